@@ -1,0 +1,400 @@
+"""Environments for the Collaborative Adaptation experiments.
+
+Top half: the multi-agent grid-world of the paper's discrete experiment, a PettingZoo ``ParallelEnv`` in
+pure Python/numpy. Bottom half: the multi-agent MuJoCo Ant (``make_ant``).
+
+Grid-world rules (README "The grid-world" has the full text and a picture):
+
+* Layout: an ASCII map, rows split by ``/`` (or newlines): ``.`` empty, ``*`` resource, an agent's first
+  letter (``b``lue, ``r``ed, ``o``range, ``g``reen, also ``p y c m``). Row 0 is the top.
+* Actions: 0 idle, 1 up, 2 down, 3 left, 4 right. All agents act simultaneously.
+* Moves go only into cells that are inside the grid and free at the start of the step. Moving into a
+  cell held by an agent that is idle this step (or malfunctioning) is a *push*: the idle agent moves one
+  cell further in that direction if that cell is inside and free; the pusher stays where it is. Moving
+  into a cell held by an agent that is itself moving is blocked, even if that agent leaves (no swaps, no
+  following). Every successful move or push claims a destination cell; if two claims name the same cell,
+  or two agents push the same idle agent, none of them happens. A blocked agent simply stays.
+* Rewards, after all moves: +10 to the agent that first occupies an unconsumed resource (walking or
+  pushed); each agent *not* on a resource cell (consumed or not: a safe spot) gets -(number of resources
+  still unconsumed after this step's consumption); the pusher gets +push_reward per successful push.
+* The episode terminates when every resource is consumed and is truncated after ``max_steps`` steps.
+* Observation (the same for every agent, and ``state()``): each agent's (row, col) scaled to [0, 1], in
+  ``possible_agents`` order, then one consumed flag per resource (row-major order).
+* ``set_malfunction(agent)`` replaces that agent's action by idle from then on (it can still be pushed);
+  it persists across ``reset()`` until ``set_malfunction(None)``.
+
+The training scripts use the dict-free fast path ``reset_array``/``step_array``; the PettingZoo API wraps
+the same core, so both give identical results.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+# MuJoCo picks its GL backend at import time; offscreen EGL works headless (set before anything imports it).
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils import seeding
+from pettingzoo import ParallelEnv
+
+AGENTS = ("blue", "red", "orange", "green")
+DEFAULT_LAYOUT = "*..*/.br./.og./*..*"
+IDLE, UP, DOWN, LEFT, RIGHT = 0, 1, 2, 3, 4
+ACTION_NAMES = ("idle", "up", "down", "left", "right")
+CONSUME_REWARD = 10.0
+# Layout letter -> agent name; possible_agents follow this order, so the default layout gives AGENTS.
+AGENT_LETTERS = {
+    "b": "blue",
+    "r": "red",
+    "o": "orange",
+    "g": "green",
+    "p": "purple",
+    "y": "yellow",
+    "c": "cyan",
+    "m": "magenta",
+}
+AGENT_COLOURS = {
+    "blue": (31, 119, 180),
+    "red": (214, 39, 40),
+    "orange": (255, 127, 14),
+    "green": (44, 160, 44),
+    "purple": (148, 103, 189),
+    "yellow": (188, 189, 34),
+    "cyan": (23, 190, 207),
+    "magenta": (227, 119, 194),
+}
+_DELTAS = ((0, 0), (-1, 0), (1, 0), (0, -1), (0, 1))
+# Normalises any integer-like action (python or numpy int, 2.0) to a python int; anything else -> None.
+_ACTION_INDEX = {a: a for a in range(len(ACTION_NAMES))}
+
+
+def parse_layout(layout: str) -> tuple[int, int, dict[str, tuple[int, int]], list[tuple[int, int]]]:
+    """Parse an ASCII map into (n_rows, n_cols, {agent: (row, col)}, [resource (row, col), ...])."""
+    if not isinstance(layout, str) or not layout.strip():
+        raise ValueError("layout is empty")
+    rows = [row.strip() for row in layout.strip().replace("\n", "/").split("/")]
+    if any(not row for row in rows):
+        raise ValueError(f"layout {layout!r} has an empty row")
+    if len({len(row) for row in rows}) > 1:
+        raise ValueError(f"layout {layout!r} has ragged rows (lengths {[len(row) for row in rows]})")
+    agents: dict[str, tuple[int, int]] = {}
+    resources = []
+    for r, row in enumerate(rows):
+        for c, ch in enumerate(row):
+            if ch == "*":
+                resources.append((r, c))
+            elif ch in AGENT_LETTERS:
+                name = AGENT_LETTERS[ch]
+                if name in agents:
+                    raise ValueError(
+                        f"layout has agent {ch!r} ({name}) twice: at {agents[name]} and {(r, c)}"
+                    )
+                agents[name] = (r, c)
+            elif ch != ".":
+                raise ValueError(
+                    f"layout has unknown letter {ch!r} at row {r}, column {c} "
+                    f"(use '.' empty, '*' resource, agent letters {''.join(AGENT_LETTERS)})"
+                )
+    if not agents:
+        raise ValueError(f"layout {layout!r} has no agents")
+    if not resources:
+        raise ValueError(f"layout {layout!r} has no resources ('*')")
+    ordered = {name: agents[name] for name in AGENT_LETTERS.values() if name in agents}
+    return len(rows), len(rows[0]), ordered, resources
+
+
+class GridWorld(ParallelEnv):
+    """The paper's cooperative resource-collection grid-world with pushing and malfunctions."""
+
+    metadata = {"name": "gridworld_v0", "render_modes": ["ansi", "rgb_array"], "render_fps": 4}
+
+    def __init__(self, layout=DEFAULT_LAYOUT, max_steps=25, push_reward=1.0, render_mode=None):
+        if isinstance(max_steps, bool) or not isinstance(max_steps, int | np.integer) or max_steps < 1:
+            raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
+        if not isinstance(push_reward, int | float | np.number) or not math.isfinite(push_reward):
+            raise ValueError(f"push_reward must be a finite number, got {push_reward!r}")
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(f"render_mode must be None, 'ansi' or 'rgb_array', got {render_mode!r}")
+        self.layout, self.max_steps, self.push_reward = layout, int(max_steps), float(push_reward)
+        self.render_mode = render_mode
+        self.n_rows, self.n_cols, starts, self.resource_cells = parse_layout(layout)
+        self.possible_agents = list(starts)
+        self.agents = list(starts)
+        self.n_agents = len(starts)
+        self.n_resources = len(self.resource_cells)
+        self.obs_dim = 2 * self.n_agents + self.n_resources
+        self._letters = [next(k for k, v in AGENT_LETTERS.items() if v == a) for a in starts]
+
+        # Flat cell index = row * n_cols + col; lookup tables keep the step loop in plain Python ints.
+        rows, cols = self.n_rows, self.n_cols
+        self._start = [r * cols + c for r, c in starts.values()]
+        self._next = []
+        for cell in range(rows * cols):
+            r, c = divmod(cell, cols)
+            targets = []
+            for dr, dc in _DELTAS:
+                inside = 0 <= r + dr < rows and 0 <= c + dc < cols
+                targets.append((r + dr) * cols + c + dc if inside else -1)
+            self._next.append(tuple(targets))
+        self._resource_of = [-1] * (rows * cols)
+        for k, (r, c) in enumerate(self.resource_cells):
+            self._resource_of[r * cols + c] = k
+        self._coords = [
+            (r / (rows - 1) if rows > 1 else 0.0, c / (cols - 1) if cols > 1 else 0.0)
+            for r, c in (divmod(cell, cols) for cell in range(rows * cols))
+        ]
+
+        box = spaces.Box(0.0, 1.0, shape=(self.obs_dim,), dtype=np.float32)
+        self.observation_spaces = {a: box for a in self.possible_agents}
+        self.action_spaces = {a: spaces.Discrete(len(ACTION_NAMES)) for a in self.possible_agents}
+        self.state_space = spaces.Box(0.0, 1.0, shape=(self.obs_dim,), dtype=np.float32)
+        self._malfunctioning = -1
+        self.np_random, _ = seeding.np_random(None)
+        self._reset_core()
+
+    # ----- spaces and malfunction -----
+    def observation_space(self, agent):
+        return self.observation_spaces[agent]
+
+    def action_space(self, agent):
+        return self.action_spaces[agent]
+
+    @property
+    def malfunctioning(self) -> str | None:
+        return None if self._malfunctioning < 0 else self.possible_agents[self._malfunctioning]
+
+    def set_malfunction(self, agent: str | None) -> None:
+        """From now on (across resets) ``agent`` acts idle whatever it chooses; None clears the malfunction."""
+        if agent is None:
+            self._malfunctioning = -1
+        elif agent in self.possible_agents:
+            self._malfunctioning = self.possible_agents.index(agent)
+        else:
+            raise ValueError(f"unknown agent {agent!r} (agents: {', '.join(self.possible_agents)})")
+
+    # ----- core (shared by both APIs) -----
+    def _reset_core(self):
+        self._pos = list(self._start)
+        self._occupant = [-1] * (self.n_rows * self.n_cols)
+        for i, cell in enumerate(self._pos):
+            self._occupant[cell] = i
+        self._consumed = [0] * self.n_resources
+        self._left = self.n_resources
+        self._t = 0
+        self._done = False
+
+    def _obs_list(self):
+        out = []
+        coords = self._coords
+        for cell in self._pos:
+            out += coords[cell]
+        out += self._consumed
+        return out
+
+    def _step_core(self, actions):
+        """Advance one step; returns per-agent lists (rewards, consumed, penalty, pushes) and the end flags."""
+        if self._done:
+            raise RuntimeError("step called after the episode ended; call reset() first")
+        n = self.n_agents
+        if len(actions) != n:
+            raise ValueError(f"expected {n} actions, got {len(actions)}")
+        acts = list(map(_ACTION_INDEX.get, actions))
+        if None in acts:
+            raise ValueError(f"actions must be integers in 0..{len(ACTION_NAMES) - 1}, got {list(actions)}")
+        if self._malfunctioning >= 0:
+            acts[self._malfunctioning] = IDLE
+        pos, occupant, nxt = self._pos, self._occupant, self._next
+
+        # Each mover proposes one claim (destination cell, mover, pushed agent or -1) using start-of-step cells.
+        claims = []
+        for i in range(n):
+            a = acts[i]
+            if a == IDLE:
+                continue
+            target = nxt[pos[i]][a]
+            if target < 0:
+                continue  # off the grid
+            k = occupant[target]
+            if k < 0:
+                claims.append((target, i, -1))
+            elif acts[k] == IDLE:
+                beyond = nxt[target][a]
+                if beyond >= 0 and occupant[beyond] < 0:
+                    claims.append((beyond, i, k))
+            # else: the cell's agent is moving itself; no following into vacated cells.
+        pushes = [0] * n
+        if len(claims) > 1:
+            pushed = [c[2] for c in claims if c[2] >= 0]
+            if len(pushed) != len(set(pushed)):  # an idle agent pushed from two sides stays
+                claims = [c for c in claims if c[2] < 0 or pushed.count(c[2]) == 1]
+            dests = [c[0] for c in claims]
+            if len(dests) != len(set(dests)):  # contested cell: every claimant stays
+                claims = [c for c in claims if dests.count(c[0]) == 1]
+        # Destinations were free at the start, so applying claims in any order gives the same result.
+        for target, i, k in claims:
+            mover = i if k < 0 else k
+            occupant[pos[mover]] = -1
+            occupant[target] = mover
+            pos[mover] = target
+            if k >= 0:
+                pushes[i] = 1
+
+        resource_of, flags = self._resource_of, self._consumed
+        consumed = [0] * n
+        for i, cell in enumerate(pos):
+            res = resource_of[cell]
+            if res >= 0 and not flags[res]:
+                flags[res] = 1
+                consumed[i] = 1
+                self._left -= 1
+        left = -float(self._left)
+        penalty = [0.0 if resource_of[cell] >= 0 else left for cell in pos]
+        pr = self.push_reward
+        rewards = [CONSUME_REWARD * c + p + pr * q for c, p, q in zip(consumed, penalty, pushes, strict=True)]
+        self._t += 1
+        terminated = self._left == 0
+        truncated = not terminated and self._t >= self.max_steps
+        self._done = terminated or truncated
+        return rewards, consumed, penalty, pushes, terminated, truncated
+
+    # ----- fast path (no dicts) -----
+    def reset_array(self, seed=None) -> np.ndarray:
+        """Reset; returns observations as an (n_agents, obs_dim) float32 array (rows identical)."""
+        if seed is not None:
+            self.np_random, _ = seeding.np_random(seed)
+        self._reset_core()
+        self.agents = list(self.possible_agents)
+        obs = np.empty((self.n_agents, self.obs_dim), dtype=np.float32)
+        obs[:] = self._obs_list()
+        return obs
+
+    def step_array(self, actions):
+        """Step with an (n_agents,) int array; returns (obs, rewards, terminated, truncated, info)."""
+        acts = actions.tolist() if isinstance(actions, np.ndarray) else list(actions)
+        rewards, consumed, penalty, pushes, terminated, truncated = self._step_core(acts)
+        if self._done:
+            self.agents = []
+        # One conversion for all per-agent numbers (rows are views): the fast path's cost is array creation.
+        parts = np.array([rewards, consumed, penalty, pushes], dtype=np.float32)
+        info = {"consumed": parts[1], "penalty": parts[2], "pushes": parts[3]}
+        obs = np.empty((self.n_agents, self.obs_dim), dtype=np.float32)
+        obs[:] = self._obs_list()
+        return obs, parts[0], terminated, truncated, info
+
+    # ----- PettingZoo API -----
+    def reset(self, seed=None, options=None):
+        """PettingZoo reset; ``options`` is accepted and ignored (the start state is fixed by the layout)."""
+        obs = self.reset_array(seed)[0]
+        return {a: obs.copy() for a in self.agents}, {a: {} for a in self.agents}
+
+    def step(self, actions):
+        if not self.agents:
+            raise RuntimeError("step called after the episode ended; call reset() first")
+        try:
+            acts = [actions[a] for a in self.possible_agents]
+        except KeyError as e:
+            raise ValueError(f"no action given for agent {e.args[0]!r}") from None
+        rewards, consumed, penalty, pushes, terminated, truncated = self._step_core(acts)
+        obs = np.array(self._obs_list(), dtype=np.float32)
+        agents = self.agents
+        observations, rews, terms, truncs, infos = {}, {}, {}, {}, {}
+        for i, a in enumerate(agents):
+            observations[a] = obs.copy()
+            rews[a] = rewards[i]
+            terms[a] = terminated
+            truncs[a] = truncated
+            infos[a] = {"consumed": consumed[i], "penalty": penalty[i], "pushes": pushes[i]}
+        if self._done:
+            self.agents = []
+        return observations, rews, terms, truncs, infos
+
+    def state(self) -> np.ndarray:
+        return np.array(self._obs_list(), dtype=np.float32)
+
+    def close(self):
+        pass
+
+    # ----- rendering -----
+    def render(self):
+        if self.render_mode == "ansi":
+            return self._render_ansi()
+        if self.render_mode == "rgb_array":
+            return self._render_rgb()
+        return None
+
+    def _render_ansi(self) -> str:
+        """Text grid: '.' empty, '*' resource, 'x' consumed resource, agent letters (capital = malfunctioning)."""
+        grid = [["."] * self.n_cols for _ in range(self.n_rows)]
+        for k, (r, c) in enumerate(self.resource_cells):
+            grid[r][c] = "x" if self._consumed[k] else "*"
+        for i, cell in enumerate(self._pos):
+            r, c = divmod(cell, self.n_cols)
+            grid[r][c] = self._letters[i].upper() if i == self._malfunctioning else self._letters[i]
+        header = f"step {self._t}/{self.max_steps}, resources left {self._left}"
+        if self.malfunctioning:
+            header += f", malfunctioning: {self.malfunctioning}"
+        return "\n".join([header] + [" ".join(row) for row in grid])
+
+    def _render_rgb(self, cell: int = 32) -> np.ndarray:
+        """A small picture: coloured agent squares, gold diamonds (resources; grey outline once consumed),
+        and a black cross on the malfunctioning agent."""
+        img = np.full((self.n_rows * cell + 1, self.n_cols * cell + 1, 3), 245, dtype=np.uint8)
+        img[::cell, :] = 200
+        img[:, ::cell] = 200
+        yy, xx = np.mgrid[0:cell, 0:cell]
+        dist = np.abs(yy - cell / 2) + np.abs(xx - cell / 2)
+        full, ring = dist <= 0.36 * cell, (dist <= 0.36 * cell) & (dist >= 0.28 * cell)
+        inset = cell // 5
+        cross = (np.abs(yy - xx) <= 1) | (np.abs(yy + xx - (cell - 1)) <= 1)
+        cross &= (yy >= inset) & (yy < cell - inset) & (xx >= inset) & (xx < cell - inset)
+        for k, (r, c) in enumerate(self.resource_cells):
+            patch = img[r * cell + 1 : (r + 1) * cell, c * cell + 1 : (c + 1) * cell]
+            if self._consumed[k]:
+                patch[ring[1:, 1:]] = (160, 160, 160)
+            else:
+                patch[full[1:, 1:]] = (230, 180, 20)
+        for i, pos in enumerate(self._pos):
+            r, c = divmod(pos, self.n_cols)
+            patch = img[r * cell : (r + 1) * cell, c * cell : (c + 1) * cell]
+            patch[inset : cell - inset, inset : cell - inset] = AGENT_COLOURS[self.possible_agents[i]]
+            if i == self._malfunctioning:
+                patch[cross] = 0
+        return img
+
+
+def make_gridworld(**kwargs) -> GridWorld:
+    """Build the grid-world (keyword arguments as for GridWorld)."""
+    return GridWorld(**kwargs)
+
+
+def save_animation(frames: list[np.ndarray], path: str, fps: int = 4) -> None:
+    """Write RGB frames to ``path`` as a .gif (imageio/pillow) or .mp4 (imageio-ffmpeg)."""
+    import imageio.v2 as imageio  # lazy: only needed when videos are captured
+
+    if len(frames) == 0:
+        raise ValueError("save_animation: no frames to write")
+    if fps <= 0:
+        raise ValueError(f"save_animation: fps must be positive, got {fps}")
+    ext = os.path.splitext(path)[1].lower()
+    if ext not in (".gif", ".mp4"):
+        raise ValueError(f"save_animation: unsupported file type {ext!r} for {path!r} (use .gif or .mp4)")
+    frames = [np.asarray(f, dtype=np.uint8) for f in frames]
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    if ext == ".gif":
+        imageio.mimsave(path, frames, duration=1000.0 / fps, loop=0)
+    else:
+        # H.264 wants sides divisible by 16; pad with edge pixels instead of letting ffmpeg rescale.
+        h, w = frames[0].shape[:2]
+        pad = ((0, -h % 16), (0, -w % 16), (0, 0))
+        frames = [np.pad(f, pad, mode="edge") for f in frames]
+        imageio.mimsave(path, frames, fps=fps, macro_block_size=1)
+
+
+def make_ant(*args, **kwargs):
+    """Multi-agent MuJoCo Ant factory (being developed in envs_ant.py; merged here later)."""
+    from envs_ant import make_ant as _make_ant
+
+    return _make_ant(*args, **kwargs)
