@@ -1,0 +1,107 @@
+"""Ant training speed: env steps/s of a real training run (acting + learning), split into env / act / learn.
+
+Each entry of SCRIPTS is run as a subprocess for a short budget (a few hundred learning updates after a
+short warm-up, evaluation nearly off) and its summary.json timers are read back: "env" is env.step, "act"
+choosing the actions (network forward + exploration), "learn" the replay sampling, update and target update
+(update every 10 env steps, batch 512, as in the paper). To add a script (e.g. MADDPG), add an entry to
+SCRIPTS: it only needs the shared experiment shell (the same options and summary.json "timing_s").
+The machine may be shared and noisy, so compare entries measured side by side in one run.
+
+    python bench/bench_continuous.py                       # CA-MQF with the defaults, 1 torch thread
+    python bench/bench_continuous.py --which ca-mqf iqf --threads 1 2 --episodes 60
+    python bench/bench_continuous.py --random-baseline 200 # random policy's return and origin distance
+"""
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+SCRIPTS = {
+    "ca-mqf": ["iqf_mqf_ca.py", "--algo", "ca-mqf"],
+    "mqf": ["iqf_mqf_ca.py", "--algo", "mqf"],
+    "iqf": ["iqf_mqf_ca.py", "--algo", "iqf"],
+    "maddpg": ["maddpg.py"],
+}
+
+
+def bench_script(name: str, episodes: int, learning_starts: int, threads: int, extra: list[str]) -> dict:
+    """Run one short training and return its timers; the run directory is thrown away."""
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = [sys.executable, os.path.join(ROOT, SCRIPTS[name][0]), *SCRIPTS[name][1:]]
+        cmd += ["--total-episodes", str(episodes), "--malfunction-episode", str(episodes // 2)]
+        cmd += [
+            "--learning-starts",
+            str(learning_starts),
+            "--eval-every",
+            str(episodes),
+            "--eval-episodes",
+            "1",
+        ]
+        cmd += ["--test-episodes", "1", "--checkpoint-every", "0", "--log-every", str(episodes)]
+        cmd += ["--torch-threads", str(threads), "--run-name", "bench", *extra]
+        subprocess.run(cmd, cwd=tmp, check=True, stdout=subprocess.DEVNULL)
+        with open(os.path.join(tmp, "runs", "bench", "summary.json")) as f:
+            summary = json.load(f)
+    t, updates = summary["timing_s"], summary["n_updates"]
+    steps = summary["global_step"] - learning_starts  # the timers start when learning starts
+    train = t["env"] + t["act"] + t["learn"]
+    return {
+        "sps": steps / train,  # env steps per second of acting + stepping + learning
+        "env_ms": 1e3 * t["env"] / steps,
+        "act_ms": 1e3 * t["act"] / steps,
+        "learn_ms": 1e3 * t["learn"] / steps,
+        "update_ms": 1e3 * t["learn"] / max(updates, 1),
+        "steps": steps,
+        "updates": updates,
+    }
+
+
+def random_baseline(episodes: int) -> dict:
+    """Uniformly random actions on the Ant, evaluated like the scripts' greedy evaluation."""
+    import numpy as np
+
+    from envs import make_ant
+
+    env, rng = make_ant(), np.random.default_rng(0)
+    returns, distances, flips = [], [], []
+    for k in range(episodes):
+        env.reset(seed=k)
+        ep_return, done = 0.0, False
+        while not done:
+            _, reward, terminated, truncated, info = env.step(rng.uniform(-1, 1, (env.n_agents, env.act_dim)))
+            ep_return, done = ep_return + reward, terminated or truncated
+        returns.append(ep_return)
+        distances.append(info["distance_from_origin"])
+        flips.append(info["upside_down"])
+    return {"team_return": float(np.mean(returns)), "team_return_std": float(np.std(returns)),
+            "origin_distance": float(np.mean(distances)), "upside_down_share": float(np.mean(flips))}  # fmt: skip
+
+
+if __name__ == "__main__":
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--which", nargs="+", default=["ca-mqf"], choices=sorted(SCRIPTS))
+    p.add_argument("--threads", nargs="+", type=int, default=[1], help="torch threads to compare")
+    p.add_argument("--episodes", type=int, default=40, help="100-step episodes per measurement")
+    p.add_argument("--learning-starts", type=int, default=600, help="warm-up steps (not timed)")
+    p.add_argument("--extra", default="", help="more options for the scripts, e.g. '--n-action-samples 100'")
+    p.add_argument("--random-baseline", type=int, default=0, help="only measure a random policy, N episodes")
+    args = p.parse_args()
+    if args.random_baseline:
+        print(json.dumps(random_baseline(args.random_baseline)))
+        sys.exit(0)
+    print(
+        f"{'script':8s} {'threads':>7s} {'SPS':>6s} {'env ms':>7s} {'act ms':>7s} {'learn ms':>8s} {'ms/update':>9s}"
+    )
+    for name in args.which:
+        for threads in args.threads:
+            r = bench_script(name, args.episodes, args.learning_starts, threads, args.extra.split())
+            print(f"{name:8s} {threads:7d} {r['sps']:6.0f} {r['env_ms']:7.3f} {r['act_ms']:7.3f} "
+                  f"{r['learn_ms']:8.3f} {r['update_ms']:9.2f}", flush=True)  # fmt: skip
+    print("ms per env step after the warm-up: env = env.step, act = choosing actions (greedy of N samples +")
+    print("noise), learn = the update every 10 steps (sampling, TD loss, Adam, soft target) spread over them")

@@ -1,0 +1,347 @@
+"""iqf_mqf_ca.py: bases, greedy selection, the IQF / MQF / CA-MQF losses, and the experiment shell."""
+
+import json
+import math
+import os
+import runpy
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from iqf_mqf_ca import (
+    Basis,
+    ReplayMemory,
+    StackedQFunctionals,
+    greedy_actions,
+    max_q,
+    multi_indices,
+    soft_update,
+    td_loss,
+)
+from relational import graph_pair
+
+SCRIPT = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "iqf_mqf_ca.py")
+AGENTS = ("agent_0", "agent_1", "agent_2", "agent_3")
+# A few 30-step episodes with small batches: every code path (warm-up, learning, evaluation, the
+# malfunction at episode 3, checkpoints) runs in seconds.
+TINY = ["--total-episodes", "6", "--malfunction-episode", "3", "--eval-every", "2", "--eval-episodes", "2"]
+TINY += ["--test-episodes", "2", "--max-episode-steps", "30", "--learning-starts", "40", "--batch-size", "32"]
+TINY += ["--buffer-size", "1000", "--n-action-samples", "64", "--checkpoint-every", "2", "--log-every", "3"]
+# The locked leg is the malfunction with state (its joint angles), so resuming it is the harder case.
+CA = ["--algo", "ca-mqf", "--malfunction-mode", "lock", "--run-name", "a"]
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    """Tiny tensors: a second thread only adds synchronisation (and the machine may be shared)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+# --- bases -----------------------------------------------------------------------------------------------
+def test_multi_indices_rank2_in_2d_are_the_six_quadratic_terms():
+    assert multi_indices(2, 2).tolist() == [[0, 0], [1, 0], [0, 1], [2, 0], [1, 1], [0, 2]]
+
+
+@pytest.mark.parametrize("dim,rank", [(1, 3), (2, 1), (2, 2), (2, 4), (3, 2)])
+def test_basis_sizes(dim, rank):
+    n_terms = math.comb(dim + rank, dim)  # multi-indices of total degree <= rank
+    assert len(multi_indices(dim, rank)) == n_terms
+    assert Basis("polynomial", dim, rank).n_features == n_terms
+    assert Basis("legendre", dim, rank).n_features == n_terms
+    assert Basis("fourier", dim, rank).n_features == 2 * n_terms - 1  # cos and sin, no sin(0)
+
+
+def test_polynomial_values_by_hand():
+    a = torch.tensor([[0.5, -0.25]])
+    # 1, x, y, x^2/4, xy/2, y^2/4: the 1/|p|^2 scaling of the quadratic terms
+    expected = [1.0, 0.5, -0.25, 0.25 / 4, -0.125 / 2, 0.0625 / 4]
+    assert Basis("polynomial", 2, 2)(a)[0].tolist() == pytest.approx(expected)
+
+
+def test_legendre_values_by_hand_and_orthogonality():
+    x = 0.5
+    p2 = (3 * x**2 - 1) / 2
+    assert Basis("legendre", 1, 2)(torch.tensor([[x]]))[0].tolist() == pytest.approx([1, x, p2 / 4])
+    # Gauss-Legendre quadrature (exact for these degrees) of phi_p * phi_q over [-1, 1]^2.
+    nodes, weights = np.polynomial.legendre.leggauss(8)
+    grid = torch.tensor(np.stack(np.meshgrid(nodes, nodes), -1).reshape(-1, 2))
+    w = torch.tensor(np.outer(weights, weights).reshape(-1))
+    basis = Basis("legendre", 2, 3).double()
+    phi = basis(grid)
+    gram = (phi * w[:, None]).T @ phi
+    off_diagonal = gram - torch.diag(torch.diag(gram))
+    assert off_diagonal.abs().max() < 1e-12
+    p = torch.as_tensor(multi_indices(2, 3)).double()
+    norms = (2 / (2 * p + 1)).prod(1) * basis.scale**2  # int P_n^2 = 2 / (2n + 1), per dimension
+    assert torch.allclose(torch.diag(gram), norms)
+    # The polynomial basis spans the same space but is not orthogonal (x^2 and 1 overlap).
+    phi = Basis("polynomial", 2, 3).double()(grid)
+    assert ((phi * w[:, None]).T @ phi)[0, 3] > 0.1
+
+
+def test_fourier_values_by_hand():
+    a = torch.tensor([[0.5, -0.25]])
+    phi = Basis("fourier", 2, 2)(a)[0].tolist()
+    theta = {p: math.pi / 2 * (p[0] * 0.5 - p[1] * 0.25) for p in [(1, 0), (0, 1), (2, 0), (1, 1), (0, 2)]}
+    s = {(1, 0): 1, (0, 1): 1, (2, 0): 4, (1, 1): 2, (0, 2): 4}
+    cos = [1.0] + [math.cos(theta[p]) / s[p] for p in theta]
+    sin = [math.sin(theta[p]) / s[p] for p in theta]
+    assert phi == pytest.approx(cos + sin, abs=1e-6)
+
+
+# --- greedy selection and targets ------------------------------------------------------------------------
+def test_greedy_action_finds_the_maximum_of_a_known_quadratic():
+    """Q_j(a) = -(a1 - u_j)^2 - 2 (a2 - v_j)^2 written in the scaled polynomial basis, one maximum per agent."""
+    basis = Basis("polynomial", 2, 2).double()
+    peaks = torch.tensor([[0.3, -0.6], [-0.8, 0.1], [0.0, 0.0], [0.9, 0.9]], dtype=torch.float64)
+    u, v = peaks[:, 0], peaks[:, 1]
+    # monomials 1, a1, a2, a1^2, a1 a2, a2^2; dividing by the scale undoes the basis's 1/|p|^2
+    monomial = torch.stack(
+        [-(u**2) - 2 * v**2, 2 * u, 4 * v, -torch.ones(4), torch.zeros(4), -2 * torch.ones(4)], 1
+    )
+    coeffs = (monomial / basis.scale)[:, None, :]  # (n_agents, B=1, K)
+    torch.manual_seed(0)
+    samples = torch.empty(20000, 2, dtype=torch.float64).uniform_(-1, 1)
+    best = greedy_actions(coeffs, samples, basis)[:, 0]
+    assert torch.allclose(best, peaks, atol=0.05)
+    assert max_q(coeffs, samples, basis)[:, 0].tolist() == pytest.approx([0.0] * 4, abs=5e-3)
+
+
+def test_stacked_network_equals_one_mlp_per_agent():
+    torch.manual_seed(0)
+    net = StackedQFunctionals(n_agents=3, obs_dim=5, n_features=6, hidden=8)
+    obs = torch.randn(3, 7, 5)
+    out = net(obs)
+    for j in range(3):
+        x = obs[j]
+        for k, (w, b) in enumerate(zip(net.weights, net.biases, strict=True)):
+            x = x @ w[j] + b[j]
+            x = torch.tanh(x) if k < 3 else x
+        assert torch.allclose(out[j], x, atol=1e-6)
+
+
+# --- IQF / MQF / CA-MQF ------------------------------------------------------------------------------------
+def test_ca_weighting_equals_the_column_sum_formula():
+    before, after = graph_pair("drop_malfunctioning", AGENTS, "agent_1")
+    assert before.coefficients.tolist() == pytest.approx([1, 1, 1, 1])  # complete graph 1/n: plain MQF
+    assert after.coefficients.tolist() == pytest.approx([1, 0.25, 1, 1])  # others stop caring about agent_1
+    torch.manual_seed(0)
+    q, next_q = torch.randn(4, 16), torch.randn(4, 16)
+    rewards, terminated = torch.randn(16), (torch.rand(16) < 0.3).float()
+    W = after.weights
+    # Q_tot = sum_i sum_j W[i, j] Q_j, spelled out
+    q_tot = sum(W[i, j] * q[j] for i in range(4) for j in range(4))
+    next_tot = sum(W[i, j] * next_q[j] for i in range(4) for j in range(4))
+    expected = ((rewards + 0.9 * (1 - terminated) * next_tot - q_tot) ** 2).mean()
+    mixing = torch.as_tensor(after.coefficients, dtype=torch.float32)
+    assert td_loss(q, next_q, rewards, terminated, 0.9, mixing).item() == pytest.approx(
+        expected.item(), rel=1e-5
+    )
+
+
+def test_iqf_agents_learn_independently_and_mqf_couples_them():
+    torch.manual_seed(0)
+    q = torch.randn(4, 8, requires_grad=True)
+    next_q, rewards, terminated = torch.randn(4, 8), torch.randn(8), torch.zeros(8)
+
+    def grad_of_agent0(q_values, mixing):
+        td_loss(q_values, next_q, rewards, terminated, 0.99, mixing).backward()
+        return q.grad[0].clone()
+
+    for mixing in (None, torch.ones(4)):  # IQF, MQF
+        q.grad = None
+        g = grad_of_agent0(q, mixing)
+        q.grad = None
+        shifted = q + torch.tensor([0.0, 5.0, 0.0, 0.0])[:, None]  # change agent_1's Q only
+        g_shifted = grad_of_agent0(shifted, mixing)
+        assert torch.equal(g, g_shifted) == (mixing is None)
+    # IQF's target: r + gamma * (agent's own max), per agent
+    loss = td_loss(q.detach(), next_q, rewards, terminated, 0.5, None)
+    assert loss.item() == pytest.approx((((rewards + 0.5 * next_q) - q.detach()) ** 2).mean(1).sum().item())
+
+
+@pytest.mark.parametrize("mixing", [None, torch.ones(4)], ids=["iqf", "mqf"])
+def test_learning_finds_each_agents_best_action_from_the_team_reward(mixing):
+    """A one-step task (gamma 0): team reward = sum_j -(a_j - peak_j)^2 from random actions; after a few
+    hundred updates of the TD loss the greedy action of every agent is near its own peak."""
+    torch.manual_seed(0)
+    peaks = torch.tensor([[0.5, -0.5], [-0.6, 0.2], [0.0, 0.7], [0.8, 0.8]])
+    basis = Basis("polynomial", 2, 2)
+    qf = StackedQFunctionals(n_agents=4, obs_dim=3, n_features=basis.n_features, hidden=32)
+    optimizer = torch.optim.Adam(qf.parameters(), lr=3e-3)
+    obs = torch.zeros(4, 256, 3)
+    for _ in range(400):
+        actions = torch.empty(4, 256, 2).uniform_(-1, 1)
+        rewards = -((actions - peaks[:, None]) ** 2).sum(-1).sum(0)  # one team reward per sample
+        q_taken = (qf(obs) * basis(actions)).sum(-1)
+        loss = td_loss(q_taken, torch.zeros(4, 256), rewards, torch.zeros(256), 0.0, mixing)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    with torch.no_grad():
+        samples = torch.empty(5000, 2).uniform_(-1, 1)
+        best = greedy_actions(qf(obs[:, :1]), samples, basis)[:, 0]
+    assert torch.allclose(best, peaks, atol=0.1), best
+
+
+def test_one_shared_index_set_gives_every_agent_the_same_time_steps():
+    memory = ReplayMemory(capacity=50, n_agents=4, obs_dim=3, act_dim=2)
+    for t in range(70):  # wraps around
+        obs = np.full((4, 3), t, np.float32) + np.arange(4)[:, None] / 10  # agent j at step t: t + j/10
+        memory.add(obs, np.full((4, 2), t), float(t), obs + 1, t % 7 == 0)
+    assert memory.size == 50
+    batch = memory.batch(np.random.default_rng(0).integers(0, memory.size, 32), "cpu")
+    t = batch["rewards"]
+    assert batch["obs"].shape == (4, 32, 3)
+    for j in range(4):
+        assert torch.allclose(batch["obs"][j, :, 0], t + j / 10)
+        assert torch.allclose(batch["next_obs"][j, :, 0], t + 1 + j / 10)
+        assert torch.equal(batch["actions"][j, :, 0], t)
+    assert torch.equal(batch["terminated"], (t % 7 == 0).float())
+    restored = ReplayMemory(capacity=50, n_agents=4, obs_dim=3, act_dim=2)
+    restored.load_state_dict(memory.state_dict())
+    assert np.array_equal(restored.obs, memory.obs) and restored.pos == memory.pos
+
+
+def test_compounded_soft_update_equals_one_update_per_step():
+    torch.manual_seed(0)
+    online, target = torch.nn.Linear(4, 3), torch.nn.Linear(4, 3)
+    stepwise = torch.nn.Linear(4, 3)
+    stepwise.load_state_dict(target.state_dict())
+    for _ in range(10):
+        soft_update(stepwise, online, 0.01)
+    soft_update(target, online, 1 - (1 - 0.01) ** 10)
+    for a, b in zip(stepwise.parameters(), target.parameters(), strict=True):
+        assert torch.allclose(a, b, atol=1e-6)
+
+
+# --- the experiment -------------------------------------------------------------------------------------
+def run(cwd, *args, check=True):
+    proc = subprocess.run(
+        [sys.executable, SCRIPT, *args], cwd=cwd, capture_output=True, text=True, timeout=300
+    )
+    if check:
+        assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc
+
+
+def read_rows(run_dir):
+    with open(os.path.join(run_dir, "eval.jsonl")) as f:
+        return [json.loads(line) for line in f]
+
+
+@pytest.fixture(scope="module")
+def ca_run(tmp_path_factory):
+    cwd = tmp_path_factory.mktemp("ca")
+    run(cwd, *CA, "--save-model", "--capture-video", *TINY)
+    return cwd
+
+
+def test_ca_mqf_smoke_run_writes_the_logging_contract(ca_run):
+    run_dir = ca_run / "runs" / "a"
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["method"] == "CA-MQF" and config["env_id"] == "Ant-4x2" and config["agents"] == list(AGENTS)
+    rows = read_rows(run_dir)
+    assert [(r["kind"], r["episode"], r["phase"]) for r in rows] == [
+        ("eval", 2, "before"),
+        ("test", 3, "before"),
+        ("eval", 4, "after"),
+        ("eval", 6, "after"),
+        ("test", 6, "after"),
+    ]
+    for r in rows:
+        assert r["n_episodes"] == 2 and np.isfinite(r["team_return"]) and r["origin_distance"] >= 0
+        assert 1 <= len(r["trajectory"]) <= 30 and len(r["trajectory"][0]) == 2
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["before"] == rows[1] and summary["after"] == rows[4]
+    assert summary["malfunction_episode"] == 3 and summary["n_updates"] > 0
+    assert any(f.startswith("events.out.tfevents") for f in os.listdir(run_dir))
+    assert (run_dir / "model.pt").exists()
+    assert sorted(os.listdir(run_dir / "videos")) == ["ep2.mp4", "ep4.mp4", "ep6.mp4"]
+
+
+@pytest.mark.parametrize(
+    "algo,method,options",
+    [("iqf", "IQF", ["--basis", "fourier"]), ("mqf", "MQF", ["--basis", "legendre", "--tau-every-step"])],
+)
+def test_iqf_and_mqf_smoke_runs_with_other_bases_and_a_locked_leg(tmp_path, algo, method, options):
+    run(tmp_path, "--algo", algo, "--run-name", "r", "--malfunction-mode", "lock", *options, *TINY)
+    summary = json.loads((tmp_path / "runs" / "r" / "summary.json").read_text())
+    assert summary["method"] == method and summary["n_updates"] > 0
+    assert (summary["before"]["phase"], summary["after"]["phase"]) == ("before", "after")
+
+
+def test_same_seed_same_log(ca_run, tmp_path):
+    """Also shows that recording videos (done in ca_run only) leaves training untouched."""
+    run(tmp_path, *CA, *TINY)
+    assert read_rows(tmp_path / "runs" / "a") == read_rows(ca_run / "runs" / "a")
+
+
+def test_resume_equals_uninterrupted(ca_run, tmp_path, monkeypatch, capsys):
+    """Continue a copy of the finished run from its last checkpoint (episode 4, after the malfunction)."""
+    shutil.copytree(ca_run / "runs", tmp_path / "runs")
+    run_dir = tmp_path / "runs" / "a"
+    for f in ("summary.json", "model.pt"):
+        os.remove(run_dir / f)
+    with open(run_dir / "eval.jsonl", "a") as f:
+        f.write('{"kind": "eval", "episode": 999, "stale": "written after the checkpoint"}\n')
+    code, err = run_in_process(monkeypatch, capsys, tmp_path, *CA, "--algo", "iqf", "--resume", *TINY)
+    assert code == 2 and "checkpoint was written with --algo ca-mqf, not iqf" in err
+    run(tmp_path, *CA, "--save-model", "--resume", *TINY)
+    assert read_rows(run_dir) == read_rows(ca_run / "runs" / "a")
+    resumed = torch.load(run_dir / "model.pt", weights_only=False)["qf"]
+    original = torch.load(ca_run / "runs" / "a" / "model.pt", weights_only=False)["qf"]
+    assert all(torch.equal(resumed[k], original[k]) for k in original)
+    assert json.loads((run_dir / "summary.json").read_text())["before"] == read_rows(run_dir)[1]
+
+
+# --- bad input: a one-line error, exit 2, nothing written --------------------------------------------------
+def run_in_process(monkeypatch, capsys, cwd, *args) -> tuple[int, str]:
+    """Run the script's main in this interpreter (no import cost), returning (exit code, stderr)."""
+    monkeypatch.chdir(cwd)
+    monkeypatch.setattr(sys, "argv", [SCRIPT, *args])
+    with pytest.raises(SystemExit) as exit_info:
+        runpy.run_path(SCRIPT, run_name="__main__")
+    return exit_info.value.code, capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["--algo", "qmix"], "unknown --algo 'qmix'"),
+        (["--basis", "wavelet"], "unknown --basis 'wavelet'"),
+        (["--relational-graph", "nonsense"], "unknown relational graph 'nonsense'"),
+        (["--rank", "0"], "--rank must be >= 1"),
+        (["--n-action-samples", "0"], "--n-action-samples must be >= 1"),
+        (["--malfunction-agent", "agent_9"], "'agent_9' is not in the env"),
+        (["--malfunction-mode", "melt"], "unknown --malfunction-mode 'melt'"),
+        (["--resume"], "--resume needs --run-name"),
+        (["--resume", "--run-name", "missing"], "no checkpoint to resume from"),
+    ],
+)
+def test_bad_input_exits_2_with_one_line(monkeypatch, capsys, tmp_path, args, message):
+    code, err = run_in_process(monkeypatch, capsys, tmp_path, *args)
+    # The last line: gymnasium_robotics prints a notice about Adroit envs on stderr when first imported.
+    last = err.strip().splitlines()[-1]
+    assert code == 2 and last.startswith("error: ") and message in last and "Traceback" not in err
+    assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").rglob("*.json"))
+
+
+def test_corrupt_checkpoint_and_existing_run_are_refused_untouched(monkeypatch, capsys, tmp_path):
+    run_dir = tmp_path / "runs" / "x"
+    run_dir.mkdir(parents=True)
+    (run_dir / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    (run_dir / "eval.jsonl").write_text('{"kind": "eval"}\n')
+    before = {p.name: p.read_bytes() for p in run_dir.iterdir()}
+    code, err = run_in_process(monkeypatch, capsys, tmp_path, "--resume", "--run-name", "x")
+    assert code == 2 and "corrupt checkpoint" in err.strip().splitlines()[-1] and "Traceback" not in err
+    code, err = run_in_process(monkeypatch, capsys, tmp_path, "--run-name", "x")
+    assert code == 2 and "already holds a run" in err
+    assert {p.name: p.read_bytes() for p in run_dir.iterdir()} == before
