@@ -29,9 +29,12 @@ the same core, so both give identical results.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import math
 import numbers
 import os
+import warnings
 
 # MuJoCo picks its GL backend at import time; offscreen EGL works headless (set before anything imports it).
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -498,7 +501,10 @@ def make_ant(
             f"render_mode must be None, 'rgb_array', 'depth_array' or 'human', got {render_mode!r}"
         )
 
-    from gymnasium_robotics import mamujoco_v1
+    # gymnasium_robotics announces an unrelated Adroit reward change on import; keep stderr for our errors.
+    with contextlib.redirect_stderr(io.StringIO()), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        from gymnasium_robotics import mamujoco_v1
 
     try:
         mamujoco_v1.get_parts_and_edges(scenario, agent_conf)
