@@ -1,0 +1,376 @@
+"""tools/report.py: CIs, recovery metrics and the tables/figures, on synthetic logs with known answers."""
+
+import csv
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+from tools import report  # noqa: E402
+
+GRID = ["blue", "red", "orange", "green"]
+ANT = ["agent_0", "agent_1", "agent_2", "agent_3"]
+
+
+def grid_row(kind, episode, phase, returns, train=None):
+    return {
+        "kind": kind,
+        "episode": episode,
+        "global_step": episode * 10,
+        "phase": phase,
+        "team_return": float(sum(returns)),
+        "returns": dict(zip(GRID, returns, strict=True)),
+        "train_team_return": float(sum(train or returns)) - 5.0,
+        "train_returns": dict(zip(GRID, [r - 1.25 for r in (train or returns)], strict=True)),
+        "n_episodes": 1,
+    }
+
+
+def ant_row(kind, episode, phase, ret, dist, traj=True):
+    row = {"kind": kind, "episode": episode, "global_step": episode * 100, "phase": phase, "team_return": ret}
+    row.update(train_team_return=ret - 10.0, origin_distance=dist, team_return_std=1.0, n_episodes=10)
+    if traj:
+        row["trajectory"] = [[0.1 * i * dist, 0.05 * i] for i in range(11)]
+    return row
+
+
+def write_run(
+    runs,
+    name,
+    method,
+    seed,
+    rows,
+    before,
+    after,
+    env_id="gridworld",
+    total=200,
+    malfunction=100,
+    summary=True,
+    tail="",
+):
+    """A run folder in the logging contract's format; `tail` is appended raw to eval.jsonl."""
+    d = runs / name
+    d.mkdir(parents=True)
+    agents = GRID if env_id == "gridworld" else ANT
+    config = {"method": method, "env_id": env_id, "agents": agents, "seed": seed, "total_episodes": total}
+    config.update(malfunction_episode=malfunction, eval_every=10, run_name=name)
+    (d / "config.json").write_text(json.dumps(config))
+    (d / "eval.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows) + tail)
+    if summary:
+        s = {"method": method, "env_id": env_id, "seed": seed, "before": before, "after": after}
+        s.update(total_episodes=total, malfunction_episode=malfunction, wall_time_s=1.0)
+        (d / "summary.json").write_text(json.dumps(s))
+    return d
+
+
+def grid_run(runs, name, method, seed, before_ret, after_ret, **kw):
+    rows = [grid_row("eval", e, "before", [6.0] * 4) for e in range(10, 101, 10)]
+    rows += [grid_row("eval", e, "after", [-27.0 + (e - 100) / 5] * 4) for e in range(110, 201, 10)]
+    before, after = grid_row("test", 100, "before", before_ret), grid_row("test", 200, "after", after_ret)
+    return write_run(runs, name, method, seed, rows, before, after, **kw)
+
+
+def run_report(runs, out, *extra):
+    cmd = [
+        sys.executable,
+        str(ROOT / "tools" / "report.py"),
+        "--runs-dir",
+        str(runs),
+        "--out-dir",
+        str(out),
+        *extra,
+    ]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+
+
+def read_csv(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+# ---------------------------------------------------------------- statistics
+@pytest.mark.parametrize(
+    "df, expected", [(1, 12.7062), (2, 4.3027), (4, 2.7764), (9, 2.2622), (29, 2.0452), (100, 1.9840)]
+)
+def test_t_quantile_matches_tables(df, expected):
+    assert report.t_quantile(0.975, df) == pytest.approx(expected, abs=1e-4)
+    assert report.t_quantile(0.025, df) == pytest.approx(-expected, abs=1e-4)
+    assert report.t_cdf(report.t_quantile(0.975, df), df) == pytest.approx(0.975, abs=1e-12)
+
+
+def test_t_cdf_closed_forms():
+    assert report.t_cdf(0.0, 7) == 0.5
+    assert report.t_cdf(1.0, 1) == pytest.approx(0.75)  # Cauchy: 1/2 + atan(1)/pi
+    assert report.t_cdf(1.0, 2) == pytest.approx(0.5 + 1 / (2 * math.sqrt(3)))  # 1/2 + t/(2 sqrt(t^2+2))
+
+
+def test_t_quantile_against_scipy():
+    stats = pytest.importorskip("scipy.stats")
+    for df in [1, 2, 3, 5, 8, 13, 30, 61, 500]:
+        for p in (0.6, 0.9, 0.975, 0.995):
+            assert report.t_quantile(p, df) == pytest.approx(stats.t.ppf(p, df), abs=1e-8)
+
+
+def test_mean_ci_hand_computed():
+    mean, half, n = report.mean_ci([1, 2, 3, 4, 5])  # s = sqrt(2.5); 2.776445 * s / sqrt(5)
+    assert (mean, n) == (3.0, 5) and half == pytest.approx(1.963243, abs=1e-6)
+    mean, half, n = report.mean_ci([6.0] * 9 + [4.0])  # s = sqrt(0.4), s / sqrt(10) = 0.2
+    assert mean == pytest.approx(5.8) and half == pytest.approx(2.262157 * 0.2, abs=1e-6)
+    mean, half, n = report.mean_ci([7.0])
+    assert mean == 7.0 and math.isnan(half) and n == 1
+    assert report.mean_ci([])[2] == 0
+
+
+def test_paper_numbers_are_transcribed_consistently():
+    for phase, methods in report.PAPER_TABLE1.items():  # each "Sum" row is the sum of the agents' rows
+        for m, cells in methods.items():
+            assert sum(cells[a][0] for a in GRID) == pytest.approx(cells["sum"][0], abs=0.011), (phase, m)
+    assert report.PAPER_TABLE1["after"]["VDN"]["green"] == (-35.70, 28.60)
+    assert report.PAPER_TABLE2["after"]["CA-MQF"] == ((768.02, 14.55), (12.80, 0.14))
+    assert report.PAPER_TABLE2["before"]["IQF"] == ((568.86, 16.06), (10.37, 0.33))
+
+
+# ---------------------------------------------------------------- recovery metrics
+def curve(before, after, malfunction=100, step=10):
+    rows = [
+        {"kind": "eval", "episode": step * (i + 1), "phase": "before", "team_return": v}
+        for i, v in enumerate(before)
+    ]
+    return rows + [
+        {"kind": "eval", "episode": malfunction + step * (i + 1), "phase": "after", "team_return": v}
+        for i, v in enumerate(after)
+    ]
+
+
+def test_recovery_on_a_ramp():
+    # drops from 24 to -100 at episode 110, climbs linearly to 0 at episode 160, stays there
+    rows = curve([24.0] * 10, [-100, -80, -60, -40, -20, 0, 0, 0, 0, 0])
+    m = report.recovery_metrics(rows, 100, final_k=5, fraction=0.9)
+    assert m["drop"] == 124.0
+    assert (m["final"], m["low"], m["threshold"]) == (0.0, -100.0, -10.0)
+    assert m["recovery_episodes"] == 60.0  # episode 160 is the first at or above -10
+    assert m["auc_per_episode"] == pytest.approx(-2500 / 90)  # ramp area 50 * -50, over 110..200
+
+
+def test_recovery_with_negative_final_level_counts_from_the_low_point():
+    # a mild dip, a collapse to -300, then a settle at -240: "regained" only at episode 140
+    rows = curve([24.0] * 3, [-50, -300, -250, -240, -240, -240, -240, -240, -240, -240])
+    m = report.recovery_metrics(rows, 100, final_k=5, fraction=0.9)
+    assert m["drop"] == 74.0 and m["final"] == -240.0 and m["threshold"] == pytest.approx(-246.0)
+    assert m["recovery_episodes"] == 40.0
+    assert m["auc_per_episode"] == pytest.approx((-1750 - 2750 - 2450 - 240 * 60) / 90)
+
+
+def test_recovery_edge_cases():
+    flat = report.recovery_metrics(curve([5.0] * 3, [5.0] * 4), 100, final_k=2)
+    assert flat["drop"] == 0.0 and flat["recovery_episodes"] == 10.0 and flat["auc_per_episode"] == 5.0
+    falling = report.recovery_metrics(curve([5.0] * 3, [4.0, 3.0, 2.0, 1.0]), 100, final_k=2)
+    assert math.isnan(falling["recovery_episodes"])  # its minimum is its last row: not recovered
+    nothing_after = report.recovery_metrics(curve([5.0] * 3, []), 100)
+    assert all(math.isnan(v) for v in nothing_after.values())
+
+
+# ---------------------------------------------------------------- tables and figures
+def test_tables_and_figures_on_synthetic_logs(tmp_path):
+    runs, out = tmp_path / "runs", tmp_path / "results"
+    for seed, after in zip(
+        [1, 2, 3], [[5.0, 10.0, 10.0, 12.0], [7.0, 10.0, 9.0, 10.0], [6.0, 10.0, 11.0, 11.0]], strict=True
+    ):
+        grid_run(runs, f"g__ca-vdn__{seed}", "CA-VDN", seed, [6.0] * 4, after)
+        grid_run(runs, f"g__vdn__{seed}", "VDN", seed, [6.0] * 4, [-70.0 - seed] * 4)
+    for seed, (ret, dist) in zip([1, 2, 3], [(180.0, 12.0), (190.0, 13.0), (200.0, 14.0)], strict=True):
+        rows = [
+            ant_row("eval", e, "before" if e <= 100 else "after", ret * e / 200, dist)
+            for e in range(20, 201, 20)
+        ]
+        before, after = (
+            ant_row("test", 100, "before", ret, dist),
+            ant_row("test", 200, "after", ret + 10, dist - 1),
+        )
+        write_run(runs, f"a__ca-mqf__{seed}", "CA-MQF", seed, rows, before, after, env_id="Ant-4x2")
+    proc = run_report(runs, out)
+    assert proc.returncode == 0, proc.stderr
+
+    t1 = {(r["phase"], r["agent"], r["method"]): r for r in read_csv(out / "table1.csv")}
+    blue = t1[("after", "blue", "CA-VDN")]  # 5, 7, 6: mean 6, s = 1, CI = 4.302653 / sqrt(3)
+    assert int(blue["n"]) == 3 and float(blue["mean"]) == 6.0
+    assert float(blue["ci95_t"]) == pytest.approx(4.302653 / math.sqrt(3), rel=1e-5)
+    assert float(t1[("after", "sum", "CA-VDN")]["mean"]) == pytest.approx((37 + 36 + 38) / 3)
+    assert float(t1[("after", "sum", "CA-VDN")]["paper_mean"]) == 37.0
+    assert float(t1[("after", "sum", "VDN")]["mean"]) == -288.0 and t1[("after", "sum", "IDQN")]["n"] == "0"
+    md1 = (out / "table1.md").read_text()
+    assert (
+        "Student-t" in md1 and "seeds 1–3 (n=3)" in md1 and "200 episodes, malfunction at episode 100" in md1
+    )
+    assert "-240.00 ± 72.87" in md1 and "6.00 ± 2.48" in md1  # paper VDN sum; our CA-VDN blue
+
+    t2 = {(r["method"], r["phase"]): r for r in read_csv(out / "table2.csv")}
+    after = t2[("CA-MQF", "after")]  # 190, 200, 210: mean 200, s = 10
+    assert float(after["episode_return"]) == 200.0 and float(after["team_reward_4x"]) == 800.0
+    assert float(after["team_reward_4x_ci95_t"]) == pytest.approx(4 * 4.302653 * 10 / math.sqrt(3), rel=1e-5)
+    assert float(after["origin_distance"]) == 12.0 and float(after["paper_team_reward_4x"]) == 768.02
+    md2 = (out / "table2.md").read_text()
+    assert "Team reward 4×" in md2 and "192.00 ± 3.64" in md2  # the paper's 768.02 ± 14.55 on the plain scale
+
+    rec = {r["method"]: r for r in read_csv(out / "recovery.csv")}
+    # every grid seed's eval curve: 24 before, -100 at 110 rising by 8 per row to -28 at 200 (final_k=10)
+    assert float(rec["VDN"]["drop"]) == 124.0 and float(rec["VDN"]["final"]) == pytest.approx(-64.0)
+    assert float(rec["VDN"]["auc_per_episode"]) == pytest.approx(-64.0)  # a straight line: its midpoint
+    # threshold -100 + 0.9 * 36 = -67.6: first reached at -68 + 8 = -60, episode 160
+    assert float(rec["CA-VDN"]["recovery_episodes"]) == 60.0
+    assert len(read_csv(out / "runs.csv")) == 9
+    for name in ("fig_gridworld_curves.png", "fig_ant_curves.png", "fig_ant_trajectories.png"):
+        png = out / name
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size < 400_000
+    assert "Table I" in proc.stdout and "Table II" in proc.stdout  # the tables are printed too
+
+
+def test_half_written_last_line_is_read_up_to_it(tmp_path):
+    runs = tmp_path / "runs"
+    grid_run(runs, "g__vdn__1", "VDN", 1, [6.0] * 4, [1.0] * 4, tail='{"kind": "eval", "episode": 21')
+    grid_run(runs, "g__vdn__2", "VDN", 2, [6.0] * 4, [3.0] * 4)
+    proc = run_report(runs, tmp_path / "out", "--no-figures")
+    assert proc.returncode == 0, proc.stderr
+    assert "g__vdn__1/eval.jsonl: last line is not complete JSON" in proc.stderr
+    rows = {r["run_name"]: r for r in read_csv(tmp_path / "out" / "runs.csv")}
+    assert set(rows) == {"g__vdn__1", "g__vdn__2"}  # the run is kept, with its 20 complete rows
+    assert rows["g__vdn__1"]["final"] == rows["g__vdn__2"]["final"]
+    messages = []
+    assert (
+        len(report.read_jsonl(runs / "g__vdn__1" / "eval.jsonl", messages.append)) == 20
+        and len(messages) == 1
+    )
+
+
+def test_empty_or_missing_runs_dir_is_a_one_line_error(tmp_path):
+    (tmp_path / "runs" / "not_a_run").mkdir(parents=True)
+    for runs in (tmp_path / "runs", tmp_path / "missing"):
+        proc = run_report(runs, tmp_path / "out")
+        assert proc.returncode == 2
+        assert proc.stderr.startswith("error: no run logs") and len(proc.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "out").exists()
+
+
+def test_mixed_budgets_are_refused_naming_the_runs(tmp_path):
+    runs = tmp_path / "runs"
+    grid_run(runs, "long__ca-vdn__1", "CA-VDN", 1, [6.0] * 4, [9.0] * 4, total=20000, malfunction=5000)
+    grid_run(runs, "tiny__ca-vdn__1", "CA-VDN", 1, [6.0] * 4, [9.0] * 4)
+    proc = run_report(runs, tmp_path / "out")
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1
+    assert (
+        "mixed budgets for CA-VDN" in proc.stderr
+        and "long__ca-vdn__1" in proc.stderr
+        and "tiny__ca-vdn__1" in proc.stderr
+    )
+    assert run_report(runs, tmp_path / "out", "--include", "tiny__*", "--no-figures").returncode == 0
+
+
+def test_incomplete_runs_are_skipped_with_a_warning(tmp_path):
+    runs = tmp_path / "runs"
+    grid_run(runs, "g__idqn__1", "IDQN", 1, [6.0] * 4, [6.0] * 4)
+    grid_run(runs, "g__idqn__2", "IDQN", 2, [6.0] * 4, [6.0] * 4, summary=False)
+    proc = run_report(runs, tmp_path / "out", "--no-figures")
+    assert proc.returncode == 0, proc.stderr
+    assert "g__idqn__2: incomplete" in proc.stderr
+    assert "Skipped (incomplete, no summary.json): g__idqn__2" in (tmp_path / "out" / "table1.md").read_text()
+    assert "6.00 (n=1)" in (tmp_path / "out" / "table1.md").read_text()
+    (runs / "g__idqn__1" / "summary.json").unlink()
+    proc = run_report(runs, tmp_path / "out")
+    assert proc.returncode == 2 and "error: no complete runs" in proc.stderr
+
+
+def test_bad_options_are_one_line_errors(tmp_path):
+    runs = tmp_path / "runs"
+    grid_run(runs, "g__idqn__1", "IDQN", 1, [6.0] * 4, [6.0] * 4)
+    for bad in (["--final-k", "0"], ["--recovery-fraction", "1.5"]):
+        proc = run_report(runs, tmp_path / "out", *bad)
+        assert proc.returncode == 2 and proc.stderr.startswith("error: ")
+
+
+# ---------------------------------------------------------------- end to end on a real run
+MISSING = [s for s in ("vdn_ca.py", "iqf_mqf_ca.py") if not (ROOT / s).exists()]
+
+
+@pytest.mark.skipif(bool(MISSING), reason=f"training scripts not written yet: {MISSING}")
+def test_runner_and_report_on_tiny_real_runs(tmp_path):
+    """CA-VDN x 2 seeds through the runner, one CA-MQF run beside it: every table and figure file."""
+    ant = ["--total-episodes", "4", "--malfunction-episode", "2", "--eval-every", "2", "--eval-episodes", "1"]
+    ant += [
+        "--test-episodes",
+        "1",
+        "--learning-starts",
+        "100",
+        "--batch-size",
+        "32",
+        "--n-action-samples",
+        "64",
+    ]
+    ant += ["--hidden-size", "32", "--max-episode-steps", "50", "--run-name", "tiny__ca-mqf__1"]
+    ant_proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "iqf_mqf_ca.py"), *ant],
+        cwd=tmp_path,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    cmd = [
+        sys.executable,
+        str(ROOT / "tools" / "runner.py"),
+        "--script",
+        str(ROOT / "vdn_ca.py"),
+        "--seeds",
+        "1",
+        "2",
+    ]
+    cmd += ["--name-prefix", "tiny", "--workers", "2", "--workdir", str(tmp_path), "--"]
+    cmd += [
+        "--total-episodes",
+        "40",
+        "--malfunction-episode",
+        "20",
+        "--eval-every",
+        "10",
+        "--print-every",
+        "20",
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert ant_proc.wait(timeout=300) == 0, ant_proc.stdout.read()[-2000:]
+
+    out = tmp_path / "results"
+    proc = run_report(tmp_path / "runs", out)
+    assert proc.returncode == 0, proc.stderr
+    for name in (
+        "table1.md",
+        "table1.csv",
+        "table2.md",
+        "table2.csv",
+        "recovery.md",
+        "recovery.csv",
+        "runs.csv",
+    ):
+        assert (out / name).stat().st_size > 0
+    for name in ("fig_gridworld_curves.png", "fig_ant_curves.png", "fig_ant_trajectories.png"):
+        assert (out / name).read_bytes()[:4] == b"\x89PNG"
+    summaries = [
+        json.loads((tmp_path / "runs" / f"tiny__vdn_ca__{s}" / "summary.json").read_text()) for s in (1, 2)
+    ]
+    t1 = {(r["phase"], r["agent"], r["method"]): r for r in read_csv(out / "table1.csv")}
+    for phase, agent in (("after", "sum"), ("before", "green")):
+        values = [
+            s[phase]["team_return"] if agent == "sum" else s[phase]["returns"][agent] for s in summaries
+        ]
+        mean, half, n = report.mean_ci(values)
+        row = t1[(phase, agent, "CA-VDN")]
+        assert int(row["n"]) == 2 and float(row["mean"]) == pytest.approx(mean)
+        assert float(row["ci95_t"]) == pytest.approx(half, abs=1e-4)
+    t2 = {(r["method"], r["phase"]): r for r in read_csv(out / "table2.csv")}
+    summary = json.loads((tmp_path / "runs" / "tiny__ca-mqf__1" / "summary.json").read_text())
+    assert float(t2[("CA-MQF", "after")]["team_reward_4x"]) == pytest.approx(
+        4 * summary["after"]["team_return"], rel=1e-5
+    )

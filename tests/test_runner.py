@@ -1,0 +1,234 @@
+"""tools/runner.py: seed x grid expansion, skip/resume, the local, ray and slurm backends, bad input."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+from tools import runner  # noqa: E402
+
+# A stand-in training script that follows the logging contract's run-folder rules.
+FAKE = """
+import json, os, sys, time
+argv = sys.argv[1:]
+name = argv[argv.index("--run-name") + 1]
+d = os.path.join("runs", name)
+if "--resume" not in argv and os.path.exists(os.path.join(d, "checkpoint.pt")):
+    print("error: run exists", file=sys.stderr); sys.exit(2)
+os.makedirs(d, exist_ok=True)
+print("training", name, "resume" if "--resume" in argv else "fresh")
+if "--sleep" in argv:  # a long run: checkpointed, then busy
+    open(os.path.join(d, "checkpoint.pt"), "w").write("x")
+    open(os.path.join(d, "pid"), "w").write(str(os.getpid()))
+    time.sleep(float(argv[argv.index("--sleep") + 1]))
+if "--fail" in argv:
+    print("error: asked to fail", file=sys.stderr); sys.exit(3)
+with open(os.path.join(d, "argv.json"), "w") as f:
+    json.dump(argv, f)
+with open(os.path.join(d, "summary.json"), "w") as f:
+    json.dump({"argv": argv}, f)
+"""
+
+
+@pytest.fixture
+def fake(tmp_path):
+    for name in ("fake.py", "idqn.py", "vdn_ca.py", "iqf_mqf_ca.py", "maddpg.py"):
+        (tmp_path / name).write_text(FAKE)
+    return tmp_path
+
+
+def args_for(tmp_path, **kw):
+    return runner.Args(**{"script": str(tmp_path / "fake.py"), "workdir": str(tmp_path), **kw})
+
+
+def argv_of(tmp_path, name):
+    return json.loads((tmp_path / "runs" / name / "argv.json").read_text())
+
+
+def test_seed_and_grid_expansion(fake):
+    jobs = runner.plan(
+        args_for(fake, seeds=[1, 2], grid=["relational-graph=vdn,green_priority", "--lr=1,2"]),
+        ["--total-episodes", "20"],
+    )
+    assert [j.name for j in jobs][:4] == ["fake-vdn-1__1", "fake-vdn-1__2", "fake-vdn-2__1", "fake-vdn-2__2"]
+    assert len(jobs) == 8 and len({j.name for j in jobs}) == 8
+    cmd = jobs[-1].cmd
+    assert cmd[:2] == [sys.executable, str(fake / "fake.py")] and jobs[-1].name == "fake-green_priority-2__2"
+    assert cmd[2:] == [
+        "--relational-graph",
+        "green_priority",
+        "--lr",
+        "2",
+        "--seed",
+        "2",
+        "--run-name",
+        "fake-green_priority-2__2",
+        "--total-episodes",
+        "20",
+    ]
+
+
+def test_protocol_presets(fake):
+    jobs = runner.plan(runner.Args(protocol="gridworld", scripts_dir=str(fake), workdir=str(fake)), [])
+    assert len(jobs) == 30 and all(j.state == "fresh" for j in jobs)
+    ca = {j.name: j.cmd for j in jobs}["gridworld__ca-vdn__3"]
+    assert ca[1] == str(fake / "vdn_ca.py") and ca[2:4] == ["--relational-graph", "green_priority"]
+    assert ca[4:] == ["--seed", "3", "--run-name", "gridworld__ca-vdn__3"]
+    assert {j.name for j in jobs} >= {"gridworld__idqn__10", "gridworld__vdn__1"}
+    ant = runner.plan(
+        runner.Args(protocol="ant", scripts_dir=str(fake), workdir=str(fake)), ["--total-episodes", "600"]
+    )
+    assert [j.name for j in ant if j.name.endswith("__1")] == [
+        "ant__iqf__1",
+        "ant__mqf__1",
+        "ant__ca-mqf__1",
+        "ant__maddpg__1",
+    ]
+    assert {j.name: j.cmd for j in ant}["ant__mqf__2"][2:4] == ["--algo", "mqf"] and len(ant) == 12
+
+
+def test_local_backend_skips_complete_resumes_checkpointed(fake, capsys):
+    runs = fake / "runs"
+    (runs / "fake__1").mkdir(parents=True)
+    (runs / "fake__1" / "summary.json").write_text("{}")  # complete: must not run again
+    (runs / "fake__2").mkdir()
+    (runs / "fake__2" / "checkpoint.pt").write_bytes(b"x")  # interrupted: must get --resume
+    assert runner.main(args_for(fake, seeds=[1, 2, 3], workers=2), ["--total-episodes", "5"]) == 0
+    assert "3 runs: 1 complete (skipped), 1 to resume, 1 to start" in capsys.readouterr().out
+    assert (runs / "fake__1" / "summary.json").read_text() == "{}" and not (
+        runs / "fake__1" / "stdout.log"
+    ).exists()
+    assert argv_of(fake, "fake__2")[-1] == "--resume" and "--resume" not in argv_of(fake, "fake__3")
+    log = (runs / "fake__3" / "stdout.log").read_text()
+    assert log.startswith("# runner ") and "training fake__3 fresh" in log
+    assert runner.main(args_for(fake, seeds=[1, 2, 3]), []) == 0  # everything complete now
+    assert "3 complete (skipped)" in capsys.readouterr().out
+
+
+def test_local_backend_reports_failures(fake, capsys):
+    assert runner.main(args_for(fake, seeds=[1, 2]), ["--fail"]) == 1
+    out, err = capsys.readouterr()
+    assert "FAILED (exit 3): fake__1" in out and "error: asked to fail" in out
+    assert "2 of 2 runs failed: fake__1, fake__2" in err
+    assert "error: asked to fail" in (fake / "runs" / "fake__2" / "stdout.log").read_text()
+
+
+def test_sigterm_stops_the_runs_and_a_rerun_resumes_them(fake):
+    cmd = [
+        sys.executable,
+        str(ROOT / "tools" / "runner.py"),
+        "--script",
+        str(fake / "fake.py"),
+        "--seeds",
+        "1",
+        "2",
+    ]
+    proc = subprocess.Popen(
+        [*cmd, "--workdir", str(fake), "--", "--sleep", "60"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    pid_file = fake / "runs" / "fake__1" / "pid"
+    deadline = time.monotonic() + 60
+    while not pid_file.exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.1)  # let the pid be written out completely
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130 and "interrupted" in err and "FAILED" not in err
+    with pytest.raises(ProcessLookupError):  # the training process went down with the runner
+        os.kill(int(pid_file.read_text()), 0)
+    assert not (fake / "runs" / "fake__2").exists()  # the queued run never started
+    again = runner.plan(args_for(fake, seeds=[1, 2]), ["--sleep", "60"])
+    assert [j.state for j in again] == ["resume", "fresh"] and again[0].cmd[-1] == "--resume"
+
+
+def test_dry_run_prints_and_runs_nothing(fake, capsys):
+    (fake / "runs" / "fake__1").mkdir(parents=True)
+    (fake / "runs" / "fake__1" / "summary.json").write_text("{}")
+    assert runner.main(args_for(fake, seeds=[1, 2], dry_run=True), []) == 0
+    out = capsys.readouterr().out
+    assert "# fake__1: complete, skipped" in out and "--run-name fake__2" in out
+    assert not (fake / "runs" / "fake__2").exists()
+
+
+def test_slurm_backend_writes_an_array_that_runs(fake):
+    (fake / "runs" / "fake__2").mkdir(parents=True)
+    (fake / "runs" / "fake__2" / "checkpoint.pt").write_bytes(b"x")
+    (fake / "runs" / "fake__3").mkdir()
+    (fake / "runs" / "fake__3" / "summary.json").write_text("{}")
+    args = args_for(fake, seeds=[1, 2, 3, 4], backend="slurm", slurm_partition="cpu", slurm_max_parallel=2)
+    assert runner.main(args, ["--total-episodes", "7"]) == 0
+    [commands] = (fake / "slurm").glob("commands-*.txt")
+    lines = commands.read_text().splitlines()
+    assert len(lines) == 3 and "fake__3" not in "".join(lines)  # the complete run is left out
+    assert lines[1].startswith("mkdir -p runs/fake__2 && ") and lines[1].endswith(
+        " --resume >> runs/fake__2/stdout.log 2>&1"
+    )
+    [script] = (fake / "slurm").glob("array-*.sbatch")
+    sbatch = script.read_text()
+    assert str(commands) in sbatch
+    for directive in (
+        "#SBATCH --array=1-3%2",
+        "#SBATCH --partition=cpu",
+        "#SBATCH --cpus-per-task=1",
+        "#SBATCH --time=24:00:00",
+    ):
+        assert directive in sbatch
+    assert (fake / "slurm" / "logs").is_dir() and not (fake / "runs" / "fake__1").exists()  # nothing ran
+    # #SBATCH lines are bash comments: run array index 2 the way a Slurm node would
+    env = {**os.environ, "SLURM_ARRAY_TASK_ID": "2"}
+    subprocess.run(["bash", str(script)], env=env, check=True, cwd="/", timeout=60)
+    assert argv_of(fake, "fake__2")[-3:] == ["--total-episodes", "7", "--resume"]
+    assert not (fake / "runs" / "fake__1").exists()
+    assert runner.main(args, ["--total-episodes", "7"]) == 0  # a second array: new files, the first kept
+    assert (
+        len(list((fake / "slurm").glob("commands-*.txt"))) == 2 and commands.read_text().splitlines() == lines
+    )
+
+
+def test_ray_backend_on_a_local_ray(fake):
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+    try:
+        assert runner.main(args_for(fake, seeds=[1, 2], backend="ray"), ["--total-episodes", "3"]) == 0
+    finally:
+        ray.shutdown()
+    for name in ("fake__1", "fake__2"):
+        assert argv_of(fake, name)[-2:] == ["--total-episodes", "3"]
+        assert "training" in (fake / "runs" / name / "stdout.log").read_text()
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--seeds", "1"], "give exactly one of --script and --protocol"),
+        (["--script", "missing.py"], "training script not found: missing.py"),
+        (["--script", "{fake}", "--grid", "lr"], 'bad --grid entry "lr"'),
+        (["--script", "{fake}", "--grid", "seed=1,2"], "--grid cannot vary --seed"),
+        (["--script", "{fake}", "--seeds", "1", "1"], "--seeds has duplicates"),
+        (["--script", "{fake}", "--", "--run-name", "x"], "--run-name after -- is set by the runner"),
+        (["--script", "{fake}", "--grid", "a=x/y,x_y"], "two runs would share the run name"),
+        (["--script", "{fake}", "--workers", "0"], "--workers must be >= 1"),
+    ],
+)
+def test_bad_input_is_a_one_line_error(fake, argv, message):
+    argv = [a.replace("{fake}", str(fake / "fake.py")) for a in argv]
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "tools" / "runner.py"), *argv],
+        capture_output=True,
+        text=True,
+        cwd=fake,
+        timeout=60,
+    )
+    assert proc.returncode == 2 and proc.stderr.strip() == f"error: {proc.stderr.strip()[7:]}"
+    assert message in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    assert not (fake / "runs").exists()

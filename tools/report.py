@@ -1,0 +1,633 @@
+"""Turn the training logs under runs/ into the paper's tables, recovery metrics and figures, offline.
+
+    python tools/report.py                                   # reads runs/, writes results/
+    python tools/report.py --include "gridworld__*" --out-dir results/grid
+
+Reads every runs/<run_name>/ (config.json, eval.jsonl, summary.json; the logging contract) and writes
+  table1.md/.csv    grid-world: each agent's greedy reward and the sum, before/after the malfunction
+  table2.md/.csv    Ant: episode return, the paper's 4x "team reward" and origin distance, before/after
+  recovery.md/.csv  drop at the malfunction, episodes to recover, post-malfunction area under the curve
+  runs.csv          the per-run numbers behind every mean (for auditing)
+  fig_gridworld_curves.png, fig_ant_curves.png, fig_ant_trajectories.png
+with the paper's numbers side by side. Every "±" is a 95% Student-t confidence interval over seeds:
+t_{0.975, n-1} * s / sqrt(n) (s: sample standard deviation, n: number of seeds).
+
+Definitions (per run, on the greedy "eval" rows' team_return; then mean ± CI over seeds):
+  drop        = last eval before the malfunction - first eval after it (positive: return lost).
+  final level = mean of the last --final-k eval rows (all after the malfunction).
+  recovery    = episodes from the malfunction episode to the first eval row, at or after the
+                post-malfunction minimum "low", that reaches low + f * (final - low), f = 0.9.
+                Measuring the way back from the low point (not "90% of final") keeps the metric
+                meaningful when returns are negative. It is relative: a method that settles on a
+                poor level "recovers" quickly to it, so read it next to the final level. NaN (not
+                recovered; the table counts such runs) if no eval from the minimum on reaches it.
+  AUC/episode = trapezoidal area under the post-malfunction eval curve divided by the episodes it
+                spans: the time-averaged post-malfunction return.
+Runs without summary.json (unfinished or killed) are skipped with a warning. A truncated last line of
+eval.jsonl (a run killed mid-write) is ignored with a warning; the rest of the log is used. Runs of one
+method with different budgets (total_episodes, malfunction_episode) are refused (exit 2, naming the
+runs); select one budget with --include.
+"""
+
+from __future__ import annotations
+
+import csv
+import fnmatch
+import json
+import math
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import tyro
+
+
+@dataclass
+class Args:
+    runs_dir: str = "runs"
+    """folder holding one sub-folder per run (config.json, eval.jsonl, summary.json)"""
+    out_dir: str = "results"
+    """folder the tables (Markdown and CSV) and figures (PNG) are written to"""
+    include: list[str] = field(default_factory=lambda: ["*"])
+    """use only runs whose folder name matches one of these glob patterns, e.g. "gridworld__*" """
+    final_k: int = 10
+    """the final level of a learning curve is the mean of its last FINAL_K eval rows"""
+    recovery_fraction: float = 0.9
+    """recovered = back this fraction of the way from the post-malfunction minimum to the final level"""
+    figures: bool = True
+    """draw the PNG figures (--no-figures: tables only)"""
+    dpi: int = 100
+    """resolution of the PNG figures"""
+
+
+METHOD_ORDER = ("IDQN", "VDN", "CA-VDN", "IQF", "MQF", "CA-MQF", "MADDPG")
+GRID_METHODS = ("IDQN", "VDN", "CA-VDN")
+ANT_METHODS = ("IQF", "MQF", "CA-MQF", "MADDPG")
+GRID_AGENTS = ("blue", "red", "orange", "green")
+PAPER_ANT_AGENTS = 4  # the paper's "team reward" is the shared episode return summed over 4 agents
+CI_NOTE = "± = 95% CI over seeds, Student-t: t<sub>0.975,n−1</sub>·s/√n."
+
+# The paper's tables as printed (mean±95% CI). Table I: 10 runs; columns IDQN, VDN, CA-VDN before the
+# malfunction, then the same after it. Table II: 3 runs; "team reward" (4x the shared episode return)
+# and origin distance (m), before then after.
+PAPER_TABLE1_TEXT = """
+blue    6.00±0.00   5.80±0.25  5.50±0.64   6.00±2.37  -74.20±18.14   6.90±0.19
+red     6.00±0.00   5.50±0.50  5.70±0.40  -2.40±12.36 -63.60±20.26   9.90±0.19
+orange  6.00±0.00   5.20±0.67  5.40±0.79   8.10±7.39  -66.50±21.47   9.70±0.40
+green   6.00±0.00   5.70±0.40  5.60±0.74 -12.70±6.45  -35.70±28.60  10.50±0.93
+sum    24.00±0.00  22.20±1.64 22.20±2.38  -1.00±22.59 -240.00±72.87 37.00±1.49
+"""
+PAPER_TABLE2_TEXT = """
+IQF     568.86±16.06  10.37±0.33  369.95±204.02  8.81±1.65
+MADDPG  296.24±15.64  13.81±0.25  340.23±20.02  11.37±0.40
+CA-MQF  724.38±19.16  13.20±0.43  768.02±14.55  12.80±0.14
+"""
+
+
+def parse_paper(text: str) -> dict[str, list[tuple[float, float]]]:
+    rows = (line.split() for line in text.strip().splitlines())
+    return {r[0]: [tuple(map(float, cell.split("±"))) for cell in r[1:]] for r in rows}
+
+
+_T1, _T2 = parse_paper(PAPER_TABLE1_TEXT), parse_paper(PAPER_TABLE2_TEXT)
+PAPER_TABLE1 = {  # [phase][method][agent or "sum"] = (mean, ci)
+    phase: {m: {agent: cells[3 * p + i] for agent, cells in _T1.items()} for i, m in enumerate(GRID_METHODS)}
+    for p, phase in enumerate(("before", "after"))
+}
+PAPER_TABLE2 = {  # [phase][method] = ((team reward, ci), (origin distance, ci))
+    phase: {m: (cells[2 * p], cells[2 * p + 1]) for m, cells in _T2.items()}
+    for p, phase in enumerate(("before", "after"))
+}
+
+
+# ---------------------------------------------------------------- statistics
+def t_cdf(t: float, df: int) -> float:
+    """Student-t CDF for an integer df >= 1, exact (Abramowitz & Stegun 26.7.3-4: finite series in theta)."""
+    if df < 1 or int(df) != df:
+        raise ValueError(f"t_cdf needs an integer df >= 1, got {df}")
+    theta = math.atan(abs(t) / math.sqrt(df))
+    s, c2 = math.sin(theta), math.cos(theta) ** 2
+    if df % 2 == 1:  # odd: (2/pi) (theta + sin cos (1 + 2/3 cos^2 + 2*4/(3*5) cos^4 + ...))
+        term, total = 1.0, 1.0 if df > 1 else 0.0
+        for k in range(1, (df - 1) // 2):
+            term *= c2 * (2 * k) / (2 * k + 1)
+            total += term
+        a = 2 / math.pi * (theta + s * math.cos(theta) * total)
+    else:  # even: sin (1 + 1/2 cos^2 + 1*3/(2*4) cos^4 + ...)
+        term, total = 1.0, 1.0
+        for k in range(1, df // 2):
+            term *= c2 * (2 * k - 1) / (2 * k)
+            total += term
+        a = s * total
+    return 0.5 + math.copysign(0.5 * a, t)
+
+
+def t_quantile(p: float, df: int) -> float:
+    """Inverse of t_cdf by bisection (no scipy needed); e.g. t_quantile(0.975, 9) = 2.2622."""
+    if not 0.0 < p < 1.0:
+        raise ValueError(f"t_quantile needs 0 < p < 1, got {p}")
+    if p < 0.5:
+        return -t_quantile(1.0 - p, df)
+    lo, hi = 0.0, 1.0
+    while t_cdf(hi, df) < p:
+        lo, hi = hi, 2.0 * hi
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if t_cdf(mid, df) < p else (lo, mid)
+        if hi - lo < 1e-12 * max(1.0, hi):
+            break
+    return 0.5 * (lo + hi)
+
+
+def mean_ci(values, level: float = 0.95, axis: int = 0):
+    """Mean and Student-t CI half-width over `axis` (seeds); the half-width is NaN for fewer than 2 values."""
+    x = np.asarray(values, dtype=float)
+    n = x.shape[axis] if x.ndim else 1
+    if n == 0:
+        return np.nan, np.nan, 0
+    mean = x.mean(axis=axis)
+    if n < 2:
+        return mean, np.full_like(mean, np.nan), n
+    half = t_quantile(0.5 + level / 2, n - 1) * x.std(axis=axis, ddof=1) / math.sqrt(n)
+    return mean, half, n
+
+
+# ---------------------------------------------------------------- recovery metrics
+def recovery_metrics(
+    rows: list[dict], malfunction_episode: float, final_k: int = 10, fraction: float = 0.9
+) -> dict:
+    """Recovery of one run from its "eval" rows (see the module docstring for the definitions).
+
+    Returns drop, final, low, threshold, recovery_episodes (counted from malfunction_episode) and
+    auc_per_episode; NaN where a phase has no rows.
+    """
+    rows = sorted((r for r in rows if r.get("kind", "eval") == "eval"), key=lambda r: r["episode"])
+    before = [r for r in rows if r.get("phase") == "before"]
+    after = [r for r in rows if r.get("phase") == "after"]
+    out = dict.fromkeys(
+        ("drop", "final", "low", "threshold", "recovery_episodes", "auc_per_episode"), math.nan
+    )
+    if not after:
+        return out
+    ep = np.array([r["episode"] for r in after], dtype=float)
+    ret = np.array([_num(r.get("team_return")) for r in after])
+    if before:
+        out["drop"] = _num(before[-1].get("team_return")) - ret[0]
+    i_low = int(np.nanargmin(ret))
+    final, low = float(np.nanmean(ret[-final_k:])), float(ret[i_low])
+    threshold = low + fraction * (final - low)
+    # "regains" counts from the low point on: a curve that dips, then collapses, has not recovered yet
+    reached = i_low + np.flatnonzero(ret[i_low:] >= threshold - 1e-9 * max(1.0, abs(threshold)))
+    out.update(final=final, low=low, threshold=threshold)
+    if reached.size:
+        out["recovery_episodes"] = float(ep[reached[0]] - malfunction_episode)
+    span = ep[-1] - ep[0]
+    out["auc_per_episode"] = float(
+        ret[0] if span == 0 else np.sum(np.diff(ep) * (ret[1:] + ret[:-1]) / 2) / span
+    )
+    return out
+
+
+# ---------------------------------------------------------------- reading the logs
+@dataclass
+class Run:
+    """A complete run: its folder name, config.json, summary.json and eval.jsonl rows."""
+
+    name: str
+    config: dict
+    summary: dict
+    rows: list[dict]
+
+    @property
+    def method(self) -> str:
+        return str(self.summary.get("method") or self.config.get("method", "?"))
+
+    @property
+    def env_id(self) -> str:
+        return str(self.summary.get("env_id") or self.config.get("env_id", "?"))
+
+    @property
+    def seed(self):
+        return self.summary.get("seed", self.config.get("seed"))
+
+    @property
+    def budget(self) -> tuple:
+        return (self.summary.get("total_episodes"), self.summary.get("malfunction_episode"))
+
+    @property
+    def agents(self) -> list[str]:
+        return list(self.config.get("agents") or self.summary["before"].get("returns", {}))
+
+    @property
+    def evals(self) -> list[dict]:
+        return [r for r in self.rows if r.get("kind") == "eval"]
+
+
+def _num(x) -> float:
+    return math.nan if x is None else float(x)
+
+
+def read_jsonl(path: Path, warn) -> list[dict]:
+    """Rows of a JSONL log; an unparsable last line (killed mid-write) is dropped with a warning."""
+    lines = path.read_text(errors="replace").splitlines()
+    rows = []
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            where = "last line" if i == len(lines) - 1 else f"line {i + 1}"
+            warn(
+                f"{path}: {where} is not complete JSON (killed mid-write?); ignored, {len(rows)} rows read so far"
+            )
+    return rows
+
+
+def load_runs(runs_dir: Path, include: list[str], warn) -> tuple[list[Run], list[str]]:
+    """(complete runs, names of incomplete ones). Raises ValueError if there are no run logs at all."""
+    if not runs_dir.is_dir():
+        raise ValueError(f"no run logs: {runs_dir}/ does not exist")
+    logs = ("config.json", "eval.jsonl", "summary.json")
+    dirs = [d for d in sorted(runs_dir.iterdir()) if d.is_dir() and any((d / f).is_file() for f in logs)]
+    dirs = [d for d in dirs if any(fnmatch.fnmatch(d.name, p) for p in include)]
+    if not dirs:
+        raise ValueError(
+            f"no run logs (config.json, eval.jsonl, summary.json) under {runs_dir}/ matching {include}"
+        )
+    runs, incomplete = [], []
+    for d in dirs:
+        try:
+            config = json.loads((d / "config.json").read_text()) if (d / "config.json").is_file() else {}
+            summary = json.loads((d / "summary.json").read_text()) if (d / "summary.json").is_file() else None
+        except json.JSONDecodeError as e:
+            warn(f"{d}: unreadable JSON ({e}); run skipped")
+            incomplete.append(d.name)
+            continue
+        rows = read_jsonl(d / "eval.jsonl", warn) if (d / "eval.jsonl").is_file() else []
+        if summary is None or not all(isinstance(summary.get(p), dict) for p in ("before", "after")):
+            last = rows[-1]["episode"] if rows else 0
+            warn(
+                f"{d}: incomplete (no summary.json with before/after test rows; eval log reaches episode {last}); skipped"
+            )
+            incomplete.append(d.name)
+            continue
+        runs.append(Run(d.name, config, summary, rows))
+    return runs, incomplete
+
+
+def group_runs(runs: list[Run]) -> dict[tuple[str, str], list[Run]]:
+    """{(env_id, method): runs}, in the paper's method order; ValueError if one group mixes budgets."""
+    groups: dict[tuple[str, str], list[Run]] = {}
+    for r in runs:
+        groups.setdefault((r.env_id, r.method), []).append(r)
+    for (env_id, method), rs in groups.items():
+        budgets = {}
+        for r in rs:
+            budgets.setdefault(r.budget, []).append(r.name)
+        if len(budgets) > 1:
+            detail = "; ".join(
+                f"{t} episodes, malfunction at {m}: {', '.join(n)}" for (t, m), n in budgets.items()
+            )
+            raise ValueError(f"mixed budgets for {method} on {env_id} ({detail}); select one with --include")
+    rank = {m: i for i, m in enumerate(METHOD_ORDER)}
+
+    def order(item):  # grid-world first, then the paper's method order
+        (env_id, method), _ = item
+        return (env_id != "gridworld", env_id, rank.get(method, len(rank)), method)
+
+    return dict(sorted(groups.items(), key=order))
+
+
+# ---------------------------------------------------------------- tables
+def fmt(mean, half, n) -> str:
+    if n == 0 or not np.isfinite(mean):
+        return "—"
+    return f"{mean:.2f} (n=1)" if n < 2 else f"{mean:.2f} ± {half:.2f}"
+
+
+def fmt_paper(v) -> str:
+    return "—" if v is None else f"{v[0]:.2f} ± {v[1]:.2f}"
+
+
+def seeds_text(rs: list[Run]) -> str:
+    seeds = sorted(r.seed for r in rs if r.seed is not None)
+    if seeds and seeds == list(range(seeds[0], seeds[0] + len(seeds))) and len(seeds) > 2:
+        return f"{seeds[0]}–{seeds[-1]}"
+    return ", ".join(map(str, seeds))
+
+
+def protocol_text(groups: dict) -> str:
+    """Seeds and budget of each method, methods that share them named together (the provenance)."""
+    shared: dict[str, list[str]] = {}
+    for (_, m), rs in groups.items():
+        total, malfunction = rs[0].budget
+        key = f"seeds {seeds_text(rs)} (n={len(rs)}), {total} episodes, malfunction at episode {malfunction}"
+        shared.setdefault(key, []).append(m)
+    parts = [f"{', '.join(ms)}: {key}" for key, ms in shared.items()]
+    return "Our runs — " + "; ".join(parts) + "." if parts else "Our runs — none found."
+
+
+def md_table(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    return "\n".join(lines + ["| " + " | ".join(map(str, r)) + " |" for r in rows])
+
+
+def write_csv(path: Path, header: list[str], rows: list[list]) -> None:
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        w.writerows([[f"{v:.6g}" if isinstance(v, float) else v for v in r] for r in rows])
+
+
+def table1(groups: dict) -> tuple[str, list[str], list[list]]:
+    """Grid-world: each agent's greedy test reward and the sum, before/after, ours vs the paper."""
+    grid = {m: rs for (env, m), rs in groups.items() if env == "gridworld"}
+    methods = list(GRID_METHODS) + [m for m in grid if m not in GRID_METHODS]
+    agents = next((rs[0].agents for rs in grid.values()), list(GRID_AGENTS))
+    header = ["Phase", "Agent"] + [f"{m} {w}" for m in methods for w in ("(ours)", "(paper)")]
+    rows, csv_rows = [], []
+    for phase in ("before", "after"):
+        for agent in [*agents, "sum"]:
+            row = [phase.capitalize() if agent == agents[0] else "", agent.capitalize()]
+            for m in methods:
+                rs = grid.get(m, [])
+                key = (lambda t: t["team_return"]) if agent == "sum" else (lambda t, a=agent: t["returns"][a])
+                mean, half, n = mean_ci([_num(key(r.summary[phase])) for r in rs])
+                paper = PAPER_TABLE1[phase].get(m, {}).get(agent)
+                row += [fmt(mean, half, n), fmt_paper(paper)]
+                csv_rows.append([phase, agent, m, n, mean, half, *(paper or ("", ""))])
+            rows.append(row)
+    md = "\n\n".join(
+        [
+            "**Table I (grid-world): each agent's greedy test reward and their sum, before and after the "
+            "green agent's malfunction.**",
+            md_table(header, rows),
+            f"{CI_NOTE} Values: the greedy test episode right before the malfunction and at the end of "
+            f"training (the runs' summary.json). {protocol_text({k: v for k, v in groups.items() if k[0] == 'gridworld'})} "
+            "Paper: its Table I (ten runs, 95% CI of unstated type).",
+        ]
+    )
+    return md, ["phase", "agent", "method", "n", "mean", "ci95_t", "paper_mean", "paper_ci95"], csv_rows
+
+
+def table2(groups: dict) -> tuple[str, list[str], list[list]]:
+    """Ant: plain episode return, the paper's 4x team reward and origin distance, before/after."""
+    ant = {k: rs for k, rs in groups.items() if k[0] != "gridworld"}
+    env_ids = sorted({env for env, _ in ant})
+    keys = [(env, m) for env in (env_ids or ["Ant-4x2"]) for m in ANT_METHODS]
+    keys += [k for k in ant if k not in keys]
+    header = "Method|Phase|n|Episode return (ours)|Paper ÷ 4|Team reward 4× (ours)|Team reward (paper)"
+    header = (header + "|Origin distance m (ours)|Origin distance (paper)").split("|")
+    rows, csv_rows = [], []
+    for env, m in keys:
+        rs = ant.get((env, m), [])
+        scale = len(rs[0].agents) if rs and rs[0].agents else PAPER_ANT_AGENTS
+        label = m if len(env_ids) <= 1 else f"{m} [{env}]"
+        for phase in ("before", "after"):
+            ret, half, n = mean_ci([_num(r.summary[phase]["team_return"]) for r in rs])
+            dist, dhalf, _ = mean_ci([_num(r.summary[phase].get("origin_distance")) for r in rs])
+            p_ret, p_dist = PAPER_TABLE2[phase].get(m, (None, None))
+            p_plain = None if p_ret is None else (p_ret[0] / PAPER_ANT_AGENTS, p_ret[1] / PAPER_ANT_AGENTS)
+            cells = [
+                fmt(ret, half, n),
+                fmt_paper(p_plain),
+                fmt(scale * ret, scale * half, n),
+                fmt_paper(p_ret),
+            ]
+            rows.append(
+                [label if phase == "before" else "", phase, n, *cells, fmt(dist, dhalf, n), fmt_paper(p_dist)]
+            )
+            ours = [ret, half, scale * ret, scale * half, dist, dhalf]
+            csv_rows.append([m, env, phase, n, *ours, *(p_ret or ("", "")), *(p_dist or ("", ""))])
+    md = "\n\n".join(
+        [
+            "**Table II (Ant): team return and origin distance, before and after the leg malfunction.**",
+            md_table(header, rows),
+            f"{CI_NOTE} Episode return: the plain shared reward summed over one episode, averaged over "
+            "each run's test episodes. Team reward 4×: the paper's scale (the authors summed the identical "
+            "team reward over the four agents), i.e. n_agents × episode return. Origin distance: the "
+            f"torso's final distance from the origin. {protocol_text(ant)} Paper: its Table II (three runs, "
+            "10000 test episodes after 60000 training episodes, malfunction at 30000).",
+        ]
+    )
+    cols = "method env_id phase n episode_return episode_return_ci95_t team_reward_4x team_reward_4x_ci95_t"
+    cols += " origin_distance origin_distance_ci95_t paper_team_reward_4x paper_team_reward_ci95"
+    cols = (cols + " paper_origin_distance paper_origin_distance_ci95").split()
+    return md, cols, csv_rows
+
+
+RECOVERY_KEYS = ("drop", "final", "recovery_episodes", "auc_per_episode")
+
+
+def recovery_table(groups: dict, final_k: int, fraction: float) -> tuple[str, list[str], list[list]]:
+    header = ["Method", "Env", "n", "Drop at malfunction", f"Final level (last {final_k} evals)"]
+    header += [f"Episodes to {fraction:.0%} recovery", "Post-malfunction AUC / episode"]
+    rows, csv_rows = [], []
+    for (env, m), rs in groups.items():
+        per_run = [recovery_metrics(r.evals, r.budget[1], final_k, fraction) for r in rs]
+        stats = [mean_ci([p[k] for p in per_run if np.isfinite(p[k])]) for k in RECOVERY_KEYS]
+        cells = [fmt(*s) for s in stats]
+        recovered = stats[RECOVERY_KEYS.index("recovery_episodes")][2]
+        if recovered < len(rs):
+            cells[RECOVERY_KEYS.index("recovery_episodes")] += f" ({recovered}/{len(rs)} recovered)"
+        rows.append([m, env, len(rs), *cells])
+        csv_rows.append([m, env, len(rs), *(v for s in stats for v in s[:2])])
+    md = "\n\n".join(
+        [
+            "**Recovery after the malfunction (greedy eval team return; not reported in the paper).**",
+            md_table(header, rows),
+            f"{CI_NOTE} Drop: last eval before the malfunction minus the first eval after it (positive = "
+            f"return lost). Final level: mean of the last {final_k} eval rows. Episodes to recovery: from the "
+            f"malfunction to the first eval, at or after the post-malfunction minimum (low), that reaches "
+            f"low + {fraction:g}·(final − low) (a relative measure: read it next to the final level; runs "
+            "that never reach it after their minimum have not recovered and are left out of its mean). AUC / episode: "
+            "trapezoidal area under the post-malfunction eval curve divided by the episodes it spans. "
+            f"{protocol_text(groups)}",
+        ]
+    )
+    cols = ["method", "env_id", "n"] + [f"{k}{s}" for k in RECOVERY_KEYS for s in ("", "_ci95_t")]
+    return md, cols, csv_rows
+
+
+def runs_rows(groups: dict, final_k: int, fraction: float) -> tuple[list[str], list[list]]:
+    header = (
+        "run_name method env_id seed total_episodes malfunction_episode before_team_return after_team_return"
+    )
+    header = header.split() + list(RECOVERY_KEYS)
+    rows = []
+    for rs in groups.values():
+        for r in rs:
+            rec = recovery_metrics(r.evals, r.budget[1], final_k, fraction)
+            tests = [_num(r.summary[phase]["team_return"]) for phase in ("before", "after")]
+            rows.append(
+                [r.name, r.method, r.env_id, r.seed, *r.budget, *tests, *(rec[k] for k in RECOVERY_KEYS)]
+            )
+    return header, rows
+
+
+# ---------------------------------------------------------------- figures
+AGENT_COLORS = {"blue": "#1632f5", "red": "#f0445a", "orange": "#ff7f0e", "green": "#8fe39b"}
+METHOD_COLORS = {"IQF": "tab:blue", "MQF": "tab:purple", "CA-MQF": "tab:green", "MADDPG": "tab:red"}
+
+
+def aligned(rs: list[Run], value) -> tuple[np.ndarray, np.ndarray]:
+    """(episodes, values (n_runs, n_episodes)) over the eval episodes that every run logged."""
+    per_run = [{row["episode"]: _num(value(row)) for row in r.evals} for r in rs]
+    episodes = sorted(set.intersection(*(set(p) for p in per_run))) if per_run else []
+    return np.array(episodes), np.array([[p[e] for e in episodes] for p in per_run])
+
+
+def band(ax, x, values, color, label=None, test=None):
+    """Paper Fig. 3 style: shaded = training mean ± CI, solid = greedy test mean over seeds."""
+    mean, half, _ = mean_ci(values)
+    half = np.nan_to_num(half)
+    ax.fill_between(x, mean - half, mean + half, color=color, alpha=0.25, lw=0)
+    ax.plot(x, mean, color=color, alpha=0.4, lw=0.6)
+    if test is not None:
+        ax.plot(x, test.mean(axis=0), color=color, lw=1.6, label=label)
+
+
+def grid_curves(plt, groups: dict):
+    """Paper Fig. 3: per-agent reward of each grid-world method, the malfunction dashed."""
+    grid = [(m, rs) for (env, m), rs in groups.items() if env == "gridworld" and rs[0].evals]
+    if not grid:
+        return None
+    fig, axes = plt.subplots(
+        1, len(grid), figsize=(max(6.4, 4.2 * len(grid)), 3.6), sharey=True, squeeze=False
+    )
+    for ax, (m, rs) in zip(axes[0], grid, strict=True):
+        for agent in rs[0].agents:
+            x, test = aligned(rs, lambda row, a=agent: row.get("returns", {}).get(a))
+            _, train = aligned(rs, lambda row, a=agent: (row.get("train_returns") or {}).get(a))
+            band(ax, x, train, AGENT_COLORS.get(agent), f"{agent.capitalize()} Agent", test)
+        ax.axvline(rs[0].budget[1], color="k", ls="--", lw=0.8)
+        ax.set(title=f"{m} (n={len(rs)})", xlabel="Episode #")
+    axes[0][0].set_ylabel("Average Reward")
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="upper center", ncol=len(labels), frameon=False)
+    fig.tight_layout(rect=(0, 0, 1, 0.9))
+    return fig
+
+
+def ant_curves(plt, groups: dict):
+    """Paper Fig. 4a: team return of each Ant method."""
+    ant = [(m, rs) for (env, m), rs in groups.items() if env != "gridworld" and rs[0].evals]
+    if not ant:
+        return None
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    for m, rs in ant:
+        x, test = aligned(rs, lambda row: row.get("team_return"))
+        _, train = aligned(rs, lambda row: row.get("train_team_return"))
+        band(ax, x, train, METHOD_COLORS.get(m), f"{m} (n={len(rs)})", test)
+    ax.axvline(ant[0][1][0].budget[1], color="k", ls="--", lw=0.8, label="malfunction")
+    ax.set(xlabel="Episode #", ylabel="Episode return (plain; ×4 = paper scale)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def ant_trajectories(plt, groups: dict):
+    """Paper Fig. 4b-c: torso x-y paths of every Ant run's test, before and after the malfunction."""
+    paths = [
+        (m, i, phase, trajectory(r, phase))
+        for (env, m), rs in groups.items()
+        if env != "gridworld"
+        for i, r in enumerate(rs)
+        for phase in ("before", "after")
+    ]
+    paths = [p for p in paths if p[3] is not None]
+    if not paths:
+        return None
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.8), sharex=True, sharey=True)
+    for m, i, phase, xy in paths:
+        ax = axes[int(phase == "after")]
+        ax.plot(
+            xy[:, 0], xy[:, 1], color=METHOD_COLORS.get(m), lw=1.2, alpha=0.8, label=m if i == 0 else None
+        )
+    for ax, phase in zip(axes, ("before", "after"), strict=True):
+        ax.plot(0, 0, "ko", ms=4)
+        ax.set(title=f"{phase} the malfunction", xlabel="x (m)")
+    axes[0].set_ylabel("y (m)")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def figures(groups: dict, out: Path, dpi: int) -> list[Path]:
+    """Draw the figures the runs have data for; returns the PNG paths written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    style = "seaborn-v0_8-darkgrid"
+    drawers = {"fig_gridworld_curves.png": grid_curves, "fig_ant_curves.png": ant_curves}
+    drawers["fig_ant_trajectories.png"] = ant_trajectories
+    written = []
+    with plt.style.context(style if style in plt.style.available else "default"):
+        for name, draw in drawers.items():
+            fig = draw(plt, groups)
+            if fig is not None:
+                fig.savefig(out / name, dpi=dpi)
+                plt.close(fig)
+                written.append(out / name)
+    return written
+
+
+def trajectory(run: Run, phase: str) -> np.ndarray | None:
+    """Torso x-y path of the phase's test row, else of the phase's last eval row that has one."""
+    candidates = [run.summary[phase]] + [r for r in reversed(run.evals) if r.get("phase") == phase]
+    for row in candidates:
+        if row.get("trajectory"):
+            return np.asarray(row["trajectory"], dtype=float).reshape(-1, 2)
+    return None
+
+
+# ---------------------------------------------------------------- main
+def report(args: Args) -> list[Path]:
+    """Write every table and figure; returns the paths written. Raises ValueError on bad input."""
+    if args.final_k < 1:
+        raise ValueError(f"--final-k must be >= 1, got {args.final_k}")
+    if not 0.0 < args.recovery_fraction <= 1.0:
+        raise ValueError(f"--recovery-fraction must be in (0, 1], got {args.recovery_fraction}")
+
+    def warn(msg):
+        print(f"warning: {msg}", file=sys.stderr)
+
+    runs, incomplete = load_runs(Path(args.runs_dir), args.include, warn)
+    if not runs:
+        raise ValueError(
+            f"no complete runs (summary.json) under {args.runs_dir}/; {len(incomplete)} incomplete skipped"
+        )
+    groups = group_runs(runs)
+    out = Path(args.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    tables = {
+        "table1": table1(groups),
+        "table2": table2(groups),
+        "recovery": recovery_table(groups, args.final_k, args.recovery_fraction),
+    }
+    for name, (md, header, rows) in tables.items():
+        if incomplete:
+            md += f"\n\nSkipped (incomplete, no summary.json): {', '.join(incomplete)}."
+        (out / f"{name}.md").write_text(md + "\n")
+        write_csv(out / f"{name}.csv", header, rows)
+        written += [out / f"{name}.md", out / f"{name}.csv"]
+        print(md + "\n")
+    write_csv(out / "runs.csv", *runs_rows(groups, args.final_k, args.recovery_fraction))
+    written.append(out / "runs.csv")
+    if args.figures:
+        written += figures(groups, out, args.dpi)
+    print("wrote " + ", ".join(str(p) for p in written))
+    return written
+
+
+if __name__ == "__main__":
+    try:
+        report(tyro.cli(Args))
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)

@@ -1,0 +1,366 @@
+"""Run training scripts over seeds (x an option grid): skip finished runs, resume interrupted ones.
+
+    python tools/runner.py --script vdn_ca.py --seeds 1 2 3 --grid relational-graph=vdn,green_priority \\
+        -- --total-episodes 20000
+    python tools/runner.py --protocol gridworld --workers 2     # IDQN, VDN, CA-VDN x seeds 1-10
+    python tools/runner.py --protocol ant --workers 2 -- --total-episodes 6000 --malfunction-episode 3000
+    python tools/runner.py --protocol gridworld --dry-run       # print the commands, run nothing
+    python tools/runner.py --protocol gridworld --backend slurm # write slurm/array-<time>.sbatch + commands
+    python tools/runner.py --protocol gridworld --backend ray --ray-address auto   # an existing Ray cluster
+
+Everything after "--" is passed to every command. Each run gets a deterministic --run-name
+(<prefix>__<label>__<seed>, e.g. gridworld__ca-vdn__3) and its stdout+stderr go to
+runs/<run_name>/stdout.log (appended, so a resumed run keeps its earlier output). A run whose
+runs/<run_name>/summary.json exists is complete and skipped; one with a checkpoint.pt but no summary
+gets --resume. Running the same command again after an interruption therefore finishes the job.
+The ray and slurm backends dispatch the same commands to an existing engine; both assume the
+working directory is on a file system every node shares.
+"""
+
+from __future__ import annotations
+
+import itertools
+import shlex
+import signal
+import subprocess
+import sys
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import tyro
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@dataclass
+class Args:
+    script: str | None = None
+    """training script to run over the seeds (e.g. vdn_ca.py); give this or --protocol"""
+    protocol: Literal["gridworld", "ant"] | None = None
+    """named protocol: gridworld = IDQN, VDN, CA-VDN x seeds 1-10 at the scripts' default budget;
+    ant = IQF, MQF, CA-MQF, MADDPG x seeds 1-3 (pass a reduced budget after --)"""
+    seeds: list[int] | None = None
+    """seeds to run (default: the protocol's, or 1 with --script)"""
+    grid: list[str] = field(default_factory=list)
+    """option grid entries "name=v1,v2" (run with --name v1, then --name v2); several entries multiply"""
+    name_prefix: str | None = None
+    """first part of every run name (default: the protocol's name, else the script's file name)"""
+    workers: int = 1
+    """runs at a time (local processes; for --backend ray, the CPUs of the local Ray it starts)"""
+    backend: Literal["local", "ray", "slurm"] = "local"
+    """local: worker processes here; ray: one Ray task per run; slurm: write an sbatch array script"""
+    dry_run: bool = False
+    """print the commands (and which runs are complete or resumed) without running anything"""
+    workdir: str = "."
+    """directory the scripts run in; their logs go to WORKDIR/runs/<run_name>/"""
+    scripts_dir: str = str(ROOT)
+    """folder holding the protocols' scripts (idqn.py, vdn_ca.py, iqf_mqf_ca.py, maddpg.py)"""
+    python: str = sys.executable
+    """Python interpreter for the commands"""
+    ray_address: str | None = None
+    """Ray cluster to join ("auto": the one this machine belongs to); default: start a local Ray"""
+    ray_cpus_per_run: float = 1.0
+    """CPUs Ray reserves for each run"""
+    slurm_dir: str = "slurm"
+    """folder (inside WORKDIR) the slurm backend writes array-<time>.sbatch, commands-<time>.txt, logs/ to"""
+    slurm_partition: str | None = None
+    """#SBATCH --partition (default: the cluster's)"""
+    slurm_time: str = "24:00:00"
+    """#SBATCH --time limit per run"""
+    slurm_cpus_per_task: int = 1
+    """#SBATCH --cpus-per-task"""
+    slurm_mem: str = "4G"
+    """#SBATCH --mem per run"""
+    slurm_max_parallel: int = 0
+    """at most this many array tasks at once (the %N of --array); 0: no limit"""
+
+
+# label, script, options: the methods of each named protocol
+PROTOCOLS = {
+    "gridworld": {
+        "seeds": list(range(1, 11)),
+        "runs": [
+            ("idqn", "idqn.py", []),
+            ("vdn", "vdn_ca.py", ["--relational-graph", "vdn"]),
+            ("ca-vdn", "vdn_ca.py", ["--relational-graph", "green_priority"]),
+        ],
+    },
+    "ant": {
+        "seeds": [1, 2, 3],
+        "runs": [
+            ("iqf", "iqf_mqf_ca.py", ["--algo", "iqf"]),
+            ("mqf", "iqf_mqf_ca.py", ["--algo", "mqf"]),
+            ("ca-mqf", "iqf_mqf_ca.py", ["--algo", "ca-mqf"]),
+            ("maddpg", "maddpg.py", []),
+        ],
+    },
+}
+RESERVED = ("--seed", "--run-name", "--resume")
+INTERRUPTED = 130  # exit code after Ctrl-C or SIGTERM, as a shell reports it
+
+
+@dataclass
+class Job:
+    name: str
+    cmd: list[str]
+    state: str  # "fresh", "resume" or "complete"
+
+
+def parse_grid(entries: list[str]) -> list[list[tuple[str, str]]]:
+    """["a=1,2", "b=x"] -> [[("a","1"),("b","x")], [("a","2"),("b","x")]]: every combination."""
+    axes = []
+    for entry in entries:
+        key, sep, values = entry.partition("=")
+        key = key.strip().lstrip("-")
+        vals = [v.strip() for v in values.split(",")]
+        if not sep or not key or not all(vals):
+            raise ValueError(f'bad --grid entry "{entry}": expected name=value1,value2')
+        if f"--{key}" in RESERVED:
+            raise ValueError(f"--grid cannot vary --{key}: the runner sets it")
+        axes.append([(key, v) for v in vals])
+    return [list(combo) for combo in itertools.product(*axes)]
+
+
+def run_state(run_dir: Path) -> str:
+    """complete: summary.json written last; resume: a checkpoint but no summary; fresh: neither."""
+    if (run_dir / "summary.json").exists():
+        return "complete"
+    return "resume" if (run_dir / "checkpoint.pt").exists() else "fresh"
+
+
+def plan(args: Args, extra: list[str]) -> list[Job]:
+    """Expand (method x grid x seed) into commands; ValueError on bad input."""
+    if (args.script is None) == (args.protocol is None):
+        raise ValueError("give exactly one of --script and --protocol")
+    if args.workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {args.workers}")
+    for opt in extra:
+        if opt.split("=")[0] in RESERVED:
+            raise ValueError(f"{opt.split('=')[0]} after -- is set by the runner; remove it")
+    if args.protocol:
+        methods = [
+            (label, str(Path(args.scripts_dir) / s), opts)
+            for label, s, opts in PROTOCOLS[args.protocol]["runs"]
+        ]
+        seeds = args.seeds or PROTOCOLS[args.protocol]["seeds"]
+        prefix = args.name_prefix or args.protocol
+    else:
+        methods = [(Path(args.script).stem, args.script, [])]
+        seeds = args.seeds or [1]
+        prefix = args.name_prefix or ""
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"--seeds has duplicates: {seeds}")
+    for _, script, _ in methods:
+        if not Path(script).is_file():
+            raise ValueError(f"training script not found: {script}")
+    runs_dir = Path(args.workdir) / "runs"
+    jobs, names = [], set()
+    for (label, script, opts), combo, seed in itertools.product(methods, parse_grid(args.grid), seeds):
+        grid_opts = [x for key, value in combo for x in (f"--{key}", value)]
+        tag = "-".join([label] + [v.replace("/", "_").replace(" ", "_") for _, v in combo])
+        name = "__".join(p for p in (prefix, tag, str(seed)) if p)
+        if name in names:
+            raise ValueError(f"two runs would share the run name {name}; use distinct --grid values")
+        names.add(name)
+        state = run_state(runs_dir / name)
+        cmd = [args.python, str(Path(script).resolve()), *opts, *grid_opts, "--seed", str(seed)]
+        cmd += ["--run-name", name, *extra] + ["--resume"] * (state == "resume")
+        jobs.append(Job(name, cmd, state))
+    return jobs
+
+
+_LOCK, _LIVE, _STOP = threading.Lock(), set(), threading.Event()  # the runs this process started
+
+
+def run_one(cmd: list[str], cwd: str, log_path: str) -> int:
+    """Run one command in cwd, appending its stdout and stderr to log_path; returns the exit code."""
+    Path(log_path).parent.mkdir(parents=True, exist_ok=True)
+    with open(log_path, "a") as log:
+        log.write(f"# runner {time.strftime('%Y-%m-%d %H:%M:%S')}: {shlex.join(cmd)}\n")
+        log.flush()
+        with _LOCK:
+            if _STOP.is_set():
+                return INTERRUPTED
+            proc = subprocess.Popen(cmd, cwd=cwd, stdout=log, stderr=subprocess.STDOUT)
+            _LIVE.add(proc)
+        try:
+            return proc.wait()
+        except BaseException:  # ray.cancel() interrupts the task: take its run down with it
+            proc.terminate()
+            proc.wait()
+            raise
+        finally:
+            with _LOCK:
+                _LIVE.discard(proc)
+
+
+def stop_all() -> None:
+    """Terminate the running runs (they resume from their last checkpoint) and start no more."""
+    with _LOCK:
+        _STOP.set()
+        for proc in _LIVE:
+            proc.terminate()
+
+
+def last_line(path: Path) -> str:
+    lines = path.read_text(errors="replace").strip().splitlines() if path.is_file() else []
+    return lines[-1] if lines else ""
+
+
+def dispatch_local(todo: list[Job], args: Args) -> dict[str, int]:
+    cwd = str(Path(args.workdir).resolve())
+    pool = ThreadPoolExecutor(max_workers=args.workers)  # the threads only wait on the processes
+    futures = {
+        pool.submit(run_one, j.cmd, cwd, str(Path(cwd) / "runs" / j.name / "stdout.log")): j for j in todo
+    }
+    try:
+        return {futures[f].name: report_done(futures[f], f.result(), args) for f in as_completed(futures)}
+    except KeyboardInterrupt:
+        pool.shutdown(wait=False, cancel_futures=True)
+        stop_all()
+        raise
+    finally:
+        pool.shutdown(wait=True)
+
+
+def dispatch_ray(todo: list[Job], args: Args) -> dict[str, int]:
+    try:
+        import ray
+    except ImportError:
+        raise ValueError(
+            "--backend ray needs the optional extra: pip install -r requirements-ray.txt"
+        ) from None
+    started = not ray.is_initialized()
+    if started:  # a caller that already ran ray.init() keeps its own instance
+        ray.init(
+            address=args.ray_address,
+            num_cpus=None if args.ray_address else args.workers,
+            include_dashboard=False,
+        )
+    try:
+        task = ray.remote(num_cpus=args.ray_cpus_per_run)(run_one)
+        cwd = str(Path(args.workdir).resolve())
+        refs = {task.remote(j.cmd, cwd, str(Path(cwd) / "runs" / j.name / "stdout.log")): j for j in todo}
+        results, pending = {}, list(refs)
+        try:
+            while pending:
+                done, pending = ray.wait(pending, num_returns=1)
+                results[refs[done[0]].name] = report_done(refs[done[0]], ray.get(done[0]), args)
+        except KeyboardInterrupt:
+            for ref in pending:
+                ray.cancel(ref)  # raises KeyboardInterrupt inside the task, whose run_one stops its run
+            raise
+        return results
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def write_slurm(todo: list[Job], args: Args) -> Path:
+    """Write <slurm_dir>/commands-<time>.txt (line i = array index i) and array-<time>.sbatch.
+
+    Each write gets new names, so an array still queued keeps the commands it was submitted with.
+    """
+    workdir = Path(args.workdir).resolve()
+    out = workdir / args.slurm_dir
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    while (out / f"commands-{stamp}.txt").exists():
+        stamp += "x"
+    commands = out / f"commands-{stamp}.txt"
+    lines = [f"mkdir -p runs/{j.name} && {shlex.join(j.cmd)} >> runs/{j.name}/stdout.log 2>&1" for j in todo]
+    commands.write_text("\n".join(lines) + "\n")
+    limit = f"%{args.slurm_max_parallel}" if args.slurm_max_parallel > 0 else ""
+    directives = [
+        f"--job-name=ca-{args.name_prefix or args.protocol or Path(args.script).stem}",
+        f"--array=1-{len(todo)}{limit}",
+        f"--cpus-per-task={args.slurm_cpus_per_task}",
+        f"--mem={args.slurm_mem}",
+        f"--time={args.slurm_time}",
+        f"--output={out}/logs/%A_%a.out",
+    ] + ([f"--partition={args.slurm_partition}"] if args.slurm_partition else [])
+    script = "\n".join(
+        ["#!/bin/bash"]
+        + [f"#SBATCH {d}" for d in directives]
+        + [
+            f"# One training run per array index: line $SLURM_ARRAY_TASK_ID of {commands.name}.",
+            "# After an interruption, run the same tools/runner.py command again: it writes a new array",
+            "# of only the unfinished runs, with --resume for those that have a checkpoint.",
+            "set -euo pipefail",
+            f"cd {shlex.quote(str(workdir))}",
+            f'eval "$(sed -n "${{SLURM_ARRAY_TASK_ID}}p" {shlex.quote(str(commands))})"',
+        ]
+    )
+    (out / f"array-{stamp}.sbatch").write_text(script + "\n")
+    return out / f"array-{stamp}.sbatch"
+
+
+def report_done(job: Job, rc: int, args: Args) -> int:
+    if _STOP.is_set():  # stopped on purpose: not a failure to report
+        return rc
+    log = Path(args.workdir) / "runs" / job.name / "stdout.log"
+    print(
+        f"{'done' if rc == 0 else f'FAILED (exit {rc})'}: {job.name}"
+        + (f"  [{log}: {last_line(log)}]" if rc else ""),
+        flush=True,
+    )
+    return rc
+
+
+def main(args: Args, extra: list[str]) -> int:
+    jobs = plan(args, extra)
+    todo = [j for j in jobs if j.state != "complete"]
+    print(
+        f"{len(jobs)} runs: {len(jobs) - len(todo)} complete (skipped), {sum(j.state == 'resume' for j in jobs)} to resume, {sum(j.state == 'fresh' for j in jobs)} to start",
+        flush=True,
+    )
+    if args.protocol == "ant" and not extra:
+        print(
+            "note: the ant protocol at the scripts' default budget is days of CPU per run; pass a reduced budget after --",
+            file=sys.stderr,
+        )
+    if args.dry_run:
+        for j in jobs:
+            print(f"# {j.name}: complete, skipped" if j.state == "complete" else shlex.join(j.cmd))
+        return 0
+    if not todo:
+        return 0
+    if args.backend == "slurm":
+        path = write_slurm(todo, args)
+        print(f"wrote {path} and its commands file ({len(todo)} runs); submit with: sbatch {path}")
+        return 0
+    results = (dispatch_ray if args.backend == "ray" else dispatch_local)(todo, args)
+    failed = sorted(name for name, rc in results.items() if rc != 0)
+    if failed:
+        print(f"{len(failed)} of {len(todo)} runs failed: {', '.join(failed)}", file=sys.stderr)
+    return 1 if failed else 0
+
+
+def split_argv(argv: list[str]) -> tuple[list[str], list[str]]:
+    """The runner's own options, and everything after the first "--" (passed to every command)."""
+    return (argv[: argv.index("--")], argv[argv.index("--") + 1 :]) if "--" in argv else (argv, [])
+
+
+def interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+if __name__ == "__main__":
+    own, extra = split_argv(sys.argv[1:])
+    args = tyro.cli(Args, args=own)
+    signal.signal(signal.SIGTERM, interrupt)  # `kill` stops the runs too, not only Ctrl-C
+    try:
+        sys.exit(main(args, extra))
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        print(
+            "interrupted: the running runs were stopped; run the same command again to resume them",
+            file=sys.stderr,
+        )
+        sys.exit(INTERRUPTED)
