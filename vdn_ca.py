@@ -75,8 +75,8 @@ class Args:
     """a progress line every this many episodes"""
 
     # Algorithm specific arguments
-    learning_rate: float = 1e-3
-    """Adam's learning rate [inferred]"""
+    learning_rate: float = 1e-4
+    """Adam's learning rate [inferred; 1e-3 lets VDN/CA-VDN lose their converged policy, see README]"""
     buffer_size: int = 50000
     """the replay memory's capacity in time steps"""
     gamma: float = 0.99

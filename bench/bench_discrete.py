@@ -105,7 +105,12 @@ if __name__ == "__main__":
     torch.set_num_threads(1)
 
     print(
-        f"Part 1: real runs of {args.episodes} episodes (1 torch thread each), extrapolated to {DEFAULT_EPISODES}"
+        f"Part 1: real runs of {args.episodes} episodes (1 torch thread each), "
+        + (
+            "the default schedule"
+            if args.episodes == DEFAULT_EPISODES
+            else f"extrapolated to {DEFAULT_EPISODES}"
+        )
     )
     header = f"{'method':8s} {'episodes/s':>10s} {'steps/s':>8s} {'env':>6s} {'acting':>7s} {'learning':>8s}"
     print(header + f" {'other':>6s} {'wall s':>7s} {'est. 20000-episode wall':>24s}")
