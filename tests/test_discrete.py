@@ -283,8 +283,8 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, args, message):
 
 
 # --- learning ----------------------------------------------------------------------------------------------
-# 2000 episodes, malfunction at 600, each epsilon decay over 300. The learning rate is 3e-4 (the default 1e-4
-# is too slow for this budget; 1e-3 makes VDN's greedy policy often degrade a few hundred episodes after epsilon
+# 2000 episodes, malfunction at 600, each epsilon decay over 300. The learning rate is 3e-4, chosen for this
+# short budget (1e-3 makes VDN's greedy policy often degrade a few hundred episodes after epsilon
 # bottoms out: measured at this budget, green rescued in 5 of seeds 1-8 with 1e-3, in 7 of 8 with 3e-4).
 LEARN = ["--total-episodes", "2000", "--malfunction-episode", "600", "--exploration-episodes", "300"]
 LEARN += ["--learning-rate", "3e-4", "--eval-every", "100", "--checkpoint-every", "2000"]
