@@ -4,7 +4,6 @@ contract, same seed same log, resume equals uninterrupted, bad input)."""
 import json
 import math
 import os
-import runpy
 import shutil
 import subprocess
 import sys
@@ -174,15 +173,6 @@ def test_resume_equals_uninterrupted(runs):
             assert torch.equal(v, b[net][k]), (net, k)
 
 
-def run_in_process(monkeypatch, capsys, cwd, *argv) -> tuple[int, str]:
-    """The script's main in this interpreter (no start-up cost): (exit code, stderr)."""
-    monkeypatch.chdir(cwd)
-    monkeypatch.setattr(sys, "argv", [SCRIPT, *argv])
-    with pytest.raises(SystemExit) as exit_info:
-        runpy.run_path(SCRIPT, run_name="__main__")
-    return exit_info.value.code, capsys.readouterr().err
-
-
 @pytest.mark.parametrize(
     "argv,message",
     [
@@ -193,28 +183,28 @@ def run_in_process(monkeypatch, capsys, cwd, *argv) -> tuple[int, str]:
         (["--resume", "--run-name", "missing"], "no checkpoint to resume from"),
     ],
 )
-def test_bad_input_exits_2_with_one_line(monkeypatch, capsys, tmp_path, argv, message):
-    code, err = run_in_process(monkeypatch, capsys, tmp_path, *argv)
+def test_bad_input_exits_2_with_one_line(run_main, tmp_path, argv, message):
+    code, err = run_main("maddpg.py", tmp_path, *argv)
     # The last line: gymnasium_robotics prints a notice about Adroit envs on stderr when first imported.
     last = err.strip().splitlines()[-1]
     assert code == 2 and last.startswith("error: ") and message in last and "Traceback" not in err
     assert not (tmp_path / "runs").exists()
 
 
-def test_corrupt_checkpoint_and_existing_run_are_refused_untouched(monkeypatch, capsys, runs, tmp_path):
+def test_corrupt_checkpoint_and_existing_run_are_refused_untouched(run_main, runs, tmp_path):
     run_dir = tmp_path / "runs" / "a"
     shutil.copytree(runs[0] / "runs" / "a", run_dir)
     (run_dir / "checkpoint.pt").write_bytes(b"not a checkpoint")
     before = {p.name: p.read_bytes() for p in run_dir.iterdir() if p.is_file()}
-    code, err = run_in_process(monkeypatch, capsys, tmp_path, "--run-name", "a", "--resume", *TINY)
+    code, err = run_main("maddpg.py", tmp_path, "--run-name", "a", "--resume", *TINY)
     assert code == 2 and "corrupt checkpoint" in err.strip().splitlines()[-1] and "Traceback" not in err
-    code, err = run_in_process(monkeypatch, capsys, tmp_path, "--run-name", "a", *TINY)
+    code, err = run_main("maddpg.py", tmp_path, "--run-name", "a", *TINY)
     assert code == 2 and "already holds a run" in err.strip().splitlines()[-1]
     assert {p.name: p.read_bytes() for p in run_dir.iterdir() if p.is_file()} == before
     shutil.copy(runs[0] / "runs" / "a" / "checkpoint.pt", run_dir / "checkpoint.pt")
     before["checkpoint.pt"] = (run_dir / "checkpoint.pt").read_bytes()
     argv = ["--run-name", "a", "--resume", "--critic-input", "state", *TINY]
-    code, err = run_in_process(monkeypatch, capsys, tmp_path, *argv)
+    code, err = run_main("maddpg.py", tmp_path, *argv)
     last = err.strip().splitlines()[-1]
     assert code == 2 and "written with --critic-input observations, not state" in last
     assert {p.name: p.read_bytes() for p in run_dir.iterdir() if p.is_file()} == before

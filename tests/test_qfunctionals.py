@@ -3,7 +3,6 @@
 import json
 import math
 import os
-import runpy
 import shutil
 import subprocess
 import sys
@@ -284,7 +283,7 @@ def test_same_seed_same_log(ca_run, tmp_path):
     assert read_rows(tmp_path / "runs" / "a") == read_rows(ca_run / "runs" / "a")
 
 
-def test_resume_equals_uninterrupted(ca_run, tmp_path, monkeypatch, capsys):
+def test_resume_equals_uninterrupted(ca_run, tmp_path, run_main):
     """Continue a copy of the finished run from its last checkpoint (episode 4, after the malfunction)."""
     shutil.copytree(ca_run / "runs", tmp_path / "runs")
     run_dir = tmp_path / "runs" / "a"
@@ -292,7 +291,7 @@ def test_resume_equals_uninterrupted(ca_run, tmp_path, monkeypatch, capsys):
         os.remove(run_dir / f)
     with open(run_dir / "eval.jsonl", "a") as f:
         f.write('{"kind": "eval", "episode": 999, "stale": "written after the checkpoint"}\n')
-    code, err = run_in_process(monkeypatch, capsys, tmp_path, *CA, "--algo", "iqf", "--resume", *TINY)
+    code, err = run_main("iqf_mqf_ca.py", tmp_path, *CA, "--algo", "iqf", "--resume", *TINY)
     assert code == 2 and "checkpoint was written with --algo ca-mqf, not iqf" in err
     run(tmp_path, *CA, "--save-model", "--resume", *TINY)
     assert read_rows(run_dir) == read_rows(ca_run / "runs" / "a")
@@ -303,15 +302,6 @@ def test_resume_equals_uninterrupted(ca_run, tmp_path, monkeypatch, capsys):
 
 
 # --- bad input: a one-line error, exit 2, nothing written --------------------------------------------------
-def run_in_process(monkeypatch, capsys, cwd, *args) -> tuple[int, str]:
-    """Run the script's main in this interpreter (no import cost), returning (exit code, stderr)."""
-    monkeypatch.chdir(cwd)
-    monkeypatch.setattr(sys, "argv", [SCRIPT, *args])
-    with pytest.raises(SystemExit) as exit_info:
-        runpy.run_path(SCRIPT, run_name="__main__")
-    return exit_info.value.code, capsys.readouterr().err
-
-
 @pytest.mark.parametrize(
     "args,message",
     [
@@ -326,22 +316,22 @@ def run_in_process(monkeypatch, capsys, cwd, *args) -> tuple[int, str]:
         (["--resume", "--run-name", "missing"], "no checkpoint to resume from"),
     ],
 )
-def test_bad_input_exits_2_with_one_line(monkeypatch, capsys, tmp_path, args, message):
-    code, err = run_in_process(monkeypatch, capsys, tmp_path, *args)
+def test_bad_input_exits_2_with_one_line(run_main, tmp_path, args, message):
+    code, err = run_main("iqf_mqf_ca.py", tmp_path, *args)
     # The last line: gymnasium_robotics prints a notice about Adroit envs on stderr when first imported.
     last = err.strip().splitlines()[-1]
     assert code == 2 and last.startswith("error: ") and message in last and "Traceback" not in err
     assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").rglob("*.json"))
 
 
-def test_corrupt_checkpoint_and_existing_run_are_refused_untouched(monkeypatch, capsys, tmp_path):
+def test_corrupt_checkpoint_and_existing_run_are_refused_untouched(run_main, tmp_path):
     run_dir = tmp_path / "runs" / "x"
     run_dir.mkdir(parents=True)
     (run_dir / "checkpoint.pt").write_bytes(b"not a checkpoint")
     (run_dir / "eval.jsonl").write_text('{"kind": "eval"}\n')
     before = {p.name: p.read_bytes() for p in run_dir.iterdir()}
-    code, err = run_in_process(monkeypatch, capsys, tmp_path, "--resume", "--run-name", "x")
+    code, err = run_main("iqf_mqf_ca.py", tmp_path, "--resume", "--run-name", "x")
     assert code == 2 and "corrupt checkpoint" in err.strip().splitlines()[-1] and "Traceback" not in err
-    code, err = run_in_process(monkeypatch, capsys, tmp_path, "--run-name", "x")
+    code, err = run_main("iqf_mqf_ca.py", tmp_path, "--run-name", "x")
     assert code == 2 and "already holds a run" in err
     assert {p.name: p.read_bytes() for p in run_dir.iterdir()} == before
