@@ -374,3 +374,44 @@ def test_runner_and_report_on_tiny_real_runs(tmp_path):
     assert float(t2[("CA-MQF", "after")]["team_reward_4x"]) == pytest.approx(
         4 * summary["after"]["team_return"], rel=1e-5
     )
+
+
+# ---------------------------------------------------------------- tools/compare.py (ablation table)
+def test_compare_lists_differing_options_final_levels_and_peak_td_loss(tmp_path):
+    from torch.utils.tensorboard import SummaryWriter
+
+    runs = tmp_path / "runs"
+    for name, lr, rets in (
+        ("slow", 1e-4, [-50.0, -40.0, -30.0, -20.0]),
+        ("fast", 1e-3, [-10.0, 0.0, 5.0, 8.0]),
+    ):
+        rows = [ant_row("eval", 100 * (i + 1), "before", r, 1.0 + i) for i, r in enumerate(rets)]
+        d = write_run(runs, name, "MQF", 1, rows, ant_row("test", 400, "before", -1.0, 2.0),
+                      ant_row("test", 400, "after", -2.0, 3.0), env_id="Ant-4x2", total=400, malfunction=399)  # fmt: skip
+        config = json.loads((d / "config.json").read_text()) | {"learning_rate": lr, "tau": 0.01}
+        (d / "config.json").write_text(json.dumps(config))
+    with SummaryWriter(runs / "fast") as writer:  # only one run logged a TD loss
+        for step, loss in enumerate([3.0, 7e5, 12.0]):
+            writer.add_scalar("losses/td_loss", loss, step)
+    cmd = [sys.executable, str(ROOT / "tools" / "compare.py"), "--runs-dir", str(runs), "--final-k", "2"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    rows = {r["run"]: r for r in read_csv(runs / "compare.csv")}
+    # learning_rate differs, so it is a column; tau, the seed and the method are shared, so they are not
+    assert set(rows["fast"]) == {"run", "learning_rate", "before_team_return", "before_origin_distance",
+                                 "final2_team_return", "final2_origin_distance", "peak_td_loss"}  # fmt: skip
+    assert float(rows["fast"]["learning_rate"]) == 1e-3 and float(rows["slow"]["learning_rate"]) == 1e-4
+    assert (
+        float(rows["slow"]["final2_team_return"]) == -25.0
+        and float(rows["fast"]["final2_team_return"]) == 6.5
+    )
+    assert float(rows["slow"]["final2_origin_distance"]) == 3.5
+    assert float(rows["fast"]["before_team_return"]) == -1.0
+    assert float(rows["fast"]["peak_td_loss"]) == 7e5 and rows["slow"]["peak_td_loss"] == "nan"
+    assert "| fast | 0.001 |" in (runs / "compare.md").read_text()
+
+
+def test_compare_without_runs_is_a_one_line_error(tmp_path):
+    cmd = [sys.executable, str(ROOT / "tools" / "compare.py"), "--runs-dir", str(tmp_path / "none")]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and proc.stderr.strip().splitlines()[-1].startswith("error: no run logs")
