@@ -111,8 +111,8 @@ class Args:
     learning_starts: int = 10_000
     """env steps of uniformly random actions before learning starts [inferred]"""
     tau: float = 0.01
-    """soft target update rate per env step (the paper's 0.01; at lr 1e-3 MQF's Q diverged with it on short
-    runs and 0.001 kept it bounded: results/ablations/ant_mqf_tau)"""
+    """soft target update rate per env step (the paper's 0.01; on short runs MQF's Q diverged with it at lr
+    1e-3 and 3e-4 alike, and 0.001 kept it bounded: results/ablations/ant_mqf_tau)"""
     tau_every_step: bool = False
     """if toggled, soft-update the target every env step; else once per update with the compounded rate
     1-(1-tau)^train_frequency, which is the same result since the online network only changes at updates"""
