@@ -112,7 +112,7 @@ class Args:
     """env steps of uniformly random actions before learning starts [inferred]"""
     tau: float = 0.01
     """soft target update rate per env step (the paper's 0.01; on short runs MQF's Q diverged with it at lr
-    1e-3 and 3e-4 alike, and 0.001 kept it bounded: results/ablations/ant_mqf_tau)"""
+    1e-3 and 3e-4 alike; 0.001 kept it bounded, and CA-MQF then walked: results/ablations, results/ant_long)"""
     tau_every_step: bool = False
     """if toggled, soft-update the target every env step; else once per update with the compounded rate
     1-(1-tau)^train_frequency, which is the same result since the online network only changes at updates"""

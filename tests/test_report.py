@@ -279,6 +279,7 @@ def test_incomplete_runs_are_skipped_with_a_warning(tmp_path):
     assert "g__idqn__2: incomplete" in proc.stderr
     assert "Skipped (incomplete, no summary.json): g__idqn__2" in (tmp_path / "out" / "table1.md").read_text()
     assert "6.00 (n=1)" in (tmp_path / "out" / "table1.md").read_text()
+    assert not (tmp_path / "out" / "table2.md").exists()  # no Ant runs: no empty Ant table
     (runs / "g__idqn__1" / "summary.json").unlink()
     proc = run_report(runs, tmp_path / "out")
     assert proc.returncode == 2 and "error: no complete runs" in proc.stderr

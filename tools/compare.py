@@ -12,6 +12,7 @@ Q-function shows here first). Writes compare.md and compare.csv into --out-dir (
 from __future__ import annotations
 
 import csv
+import logging
 import math
 import sys
 from dataclasses import dataclass
@@ -44,6 +45,9 @@ def peak_td_loss(run_dir: Path) -> float:
         return math.nan
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+    # A resumed run's events restart at its checkpoint; the accumulator drops the superseded ones (and
+    # would log a warning per run saying so).
+    logging.getLogger("tensorboard").setLevel(logging.ERROR)
     events = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
     events.Reload()
     if "losses/td_loss" not in events.Tags()["scalars"]:

@@ -605,11 +605,12 @@ def report(args: Args) -> list[Path]:
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written = []
-    tables = {
-        "table1": table1(groups),
-        "table2": table2(groups),
-        "recovery": recovery_table(groups, args.final_k, args.recovery_fraction),
-    }
+    tables = {}  # a table only for the environments that have runs, so no empty table is written
+    if any(env == "gridworld" for env, _ in groups):
+        tables["table1"] = table1(groups)
+    if any(env != "gridworld" for env, _ in groups):
+        tables["table2"] = table2(groups)
+    tables["recovery"] = recovery_table(groups, args.final_k, args.recovery_fraction)
     for name, (md, header, rows) in tables.items():
         if incomplete:
             md += f"\n\nSkipped (incomplete, no summary.json): {', '.join(incomplete)}."
