@@ -335,3 +335,29 @@ def test_corrupt_checkpoint_and_existing_run_are_refused_untouched(run_main, tmp
     code, err = run_main("iqf_mqf_ca.py", tmp_path, "--run-name", "x")
     assert code == 2 and "already holds a run" in err
     assert {p.name: p.read_bytes() for p in run_dir.iterdir()} == before
+
+
+def test_inspect_q_reads_a_checkpoint_and_recomputes_its_q(ca_run, run_main, tmp_path):
+    sys.path.insert(0, os.path.join(os.path.dirname(SCRIPT), "tools"))
+    from inspect_q import Args, inspect
+
+    ckpt_path = ca_run / "runs" / "a" / "checkpoint.pt"
+    r = inspect(Args(str(ckpt_path), last=50))
+    ckpt = torch.load(ckpt_path, weights_only=False)
+    memory = ckpt["memory"]
+    assert r["episode"] == ckpt["episode"] == 4 and r["n_transitions"] == 50
+    newest = (memory["pos"] - 1 - np.arange(50)) % len(memory["rewards"])
+    assert r["mean_reward"] == pytest.approx(float(memory["rewards"][newest].mean()))
+    # Q of the taken actions, recomputed here from the saved online network
+    basis = Basis("polynomial", 2, 2)
+    qf = StackedQFunctionals(4, memory["obs"].shape[-1], basis.n_features, ckpt["args"]["hidden_size"])
+    qf.load_state_dict(ckpt["nets"]["qf"])
+    obs, actions = torch.from_numpy(memory["obs"][:, newest]), torch.from_numpy(memory["actions"][:, newest])
+    with torch.no_grad():
+        expected = (qf(obs) * basis(actions)).sum(-1).mean(1)
+    assert r["q_taken"] == pytest.approx(expected.tolist(), rel=1e-5)
+    # the max over samples bounds Q at the greedy action; |a| <= 1
+    assert all(0 <= a <= 1 for a in r["greedy_abs_action"]) and len(r["max_q"]) == len(r["target_max_q"]) == 4
+    (tmp_path / "bad.pt").write_bytes(b"garbage")
+    code, err = run_main("tools/inspect_q.py", tmp_path, str(tmp_path / "bad.pt"))
+    assert code == 2 and "corrupt checkpoint" in err and "Traceback" not in err

@@ -1,0 +1,84 @@
+"""What a Q-Functionals checkpoint believes, next to what its agents were paid.
+
+On the latest transitions in the checkpoint's replay memory, per agent: the mean Q of the actions taken, the
+mean max over sampled actions (online and target network) and how hard the greedy action pushes (mean |a|),
+beside the mean reward of those transitions and the return of an episode paid that much at every step. A Q far
+above that return is the overestimation that made the long CA-MQF run diverge (README, "A longer run").
+
+    python tools/inspect_q.py runs/ant_long__ca-mqf__1/checkpoint.pt
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import tyro
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from iqf_mqf_ca import Basis, StackedQFunctionals, greedy_actions, load_checkpoint, max_q  # noqa: E402
+
+
+@dataclass
+class Args:
+    checkpoint: tyro.conf.Positional[str]
+    """an iqf_mqf_ca.py checkpoint.pt"""
+    last: int = 2000
+    """use this many of the latest transitions in the replay memory"""
+    n_action_samples: int = 1000
+    """uniformly sampled actions for the max and the greedy action"""
+    seed: int = 0
+    """seed of the action samples"""
+
+
+@torch.no_grad()
+def inspect(args: Args) -> dict:
+    if args.last < 1 or args.n_action_samples < 1:
+        raise ValueError("--last and --n-action-samples must be >= 1")
+    ckpt = load_checkpoint(args.checkpoint)
+    if "qf" not in ckpt.get("nets", {}):
+        raise ValueError(f"{args.checkpoint} is not an iqf_mqf_ca.py checkpoint (no Q-Functionals in it)")
+    run, memory = ckpt["args"], ckpt["memory"]
+    n_agents, size, obs_dim = memory["obs"].shape
+    act_dim = memory["actions"].shape[-1]
+    idx = (memory["pos"] - 1 - np.arange(min(args.last, size))) % size  # newest first; the memory is a ring
+    obs, actions = torch.from_numpy(memory["obs"][:, idx]), torch.from_numpy(memory["actions"][:, idx])
+    basis = Basis(run["basis"], act_dim, run["rank"])
+    nets = {}
+    for k in ("qf", "target"):
+        nets[k] = StackedQFunctionals(n_agents, obs_dim, basis.n_features, run["hidden_size"])
+        nets[k].load_state_dict(ckpt["nets"][k])
+    samples = torch.empty(args.n_action_samples, act_dim).uniform_(
+        -1, 1, generator=torch.Generator().manual_seed(args.seed)
+    )
+    coeffs = nets["qf"](obs)
+    reward = float(memory["rewards"][idx].mean())
+    gamma, horizon = run["gamma"], run["max_episode_steps"]
+    return {
+        "episode": ckpt["episode"],
+        "n_transitions": len(idx),
+        "mean_reward": reward,
+        "constant_reward_return": reward * (1 - gamma**horizon) / (1 - gamma),
+        "q_taken": (coeffs * basis(actions)).sum(-1).mean(1).tolist(),
+        "max_q": max_q(coeffs, samples, basis).mean(1).tolist(),
+        "target_max_q": max_q(nets["target"](obs), samples, basis).mean(1).tolist(),
+        "greedy_abs_action": greedy_actions(coeffs, samples, basis).abs().mean((1, 2)).tolist(),
+    }
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    try:
+        r = inspect(args)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+    print(f"episode {r['episode']}, the latest {r['n_transitions']} transitions: mean reward {r['mean_reward']:.3f} "
+          f"per step; an episode paid that every step returns {r['constant_reward_return']:.1f} (discounted)")  # fmt: skip
+    print("agent    Q(taken)   max Q   target max Q   greedy |a|")
+    for j in range(len(r["q_taken"])):
+        print(f"{j:>5} {r['q_taken'][j]:>11.1f} {r['max_q'][j]:>7.1f} {r['target_max_q'][j]:>14.1f} "
+              f"{r['greedy_abs_action'][j]:>12.2f}")  # fmt: skip
