@@ -56,7 +56,9 @@ def peak_td_loss(run_dir: Path) -> float:
 
 
 def fmt(x) -> str:
-    return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.4g}"
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "—"
+    return str(x) if isinstance(x, int) else f"{x:.4g}"  # 11000 episodes, not 1.1e+04
 
 
 def main(args: Args) -> None:
