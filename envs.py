@@ -678,6 +678,14 @@ class MaMuJoCoTeam:
             m.jnt_limited[joints] = True
             self._hold_lock()
 
+    def joint_angles(self, agent: str) -> np.ndarray | None:
+        """The current angles of `agent`'s joints (what a lock at this moment would hold); None when its
+        actuators drive tendons or sites rather than joints."""
+        m, dead = self.model, self.actuators[agent]
+        if not (m.actuator_trntype[dead] == 0).all():  # 0 = mjTRN_JOINT
+            return None
+        return self.data.qpos[m.jnt_qposadr[m.actuator_trnid[dead, 0]]].copy()
+
     def _paint_legs(self) -> None:
         """Colour the geoms of the bodies each agent's joints move (only when rendering)."""
         if self.render_mode is None:

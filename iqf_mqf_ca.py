@@ -14,15 +14,18 @@ import json
 import math
 import os
 import random
+import shutil
 import sys
 import time
 from dataclasses import dataclass
+from typing import Literal
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering; must precede the mujoco import
 
 import numpy as np
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 import tyro
 from torch.utils.tensorboard import SummaryWriter
 
@@ -58,6 +61,11 @@ class Args:
     """if toggled, continue runs/{run_name} from its checkpoint.pt (needs --run-name)"""
     checkpoint_every: int = 1000
     """write runs/{run_name}/checkpoint.pt every this many episodes (0: never)"""
+    malfunction_checkpoint: bool = False
+    """if toggled, write runs/{run_name}/malfunction.pt at the malfunction episode, before the leg fails"""
+    branch_from: str | None = None
+    """a malfunction.pt to start from: reuse its pre-malfunction training and change only what happens
+    after (--algo mqf/ca-mqf, --relational-graph, --malfunction-mode/-agent, --total-episodes)"""
 
     # Environment and experiment
     scenario: str = "Ant"
@@ -113,9 +121,26 @@ class Args:
     tau: float = 0.01
     """soft target update rate per env step (the paper's 0.01; on short runs MQF's Q diverged with it at lr
     1e-3 and 3e-4 alike; 0.001 kept it bounded, and CA-MQF then walked: results/ablations, results/ant_long)"""
+    tau_per: Literal["env-step", "update"] = "env-step"
+    """where --tau applies: env-step (the paper's text, "at each time-step") or update (the authors' code:
+    once per learning update, i.e. 1/train_frequency as fast)"""
     tau_every_step: bool = False
-    """if toggled, soft-update the target every env step; else once per update with the compounded rate
-    1-(1-tau)^train_frequency, which is the same result since the online network only changes at updates"""
+    """with --tau-per env-step: if toggled, soft-update the target every env step; else once per update with
+    the compounded rate 1-(1-tau)^train_frequency (the same result: the online net only changes at updates)"""
+    td_loss: Literal["squared", "huber"] = "squared"
+    """TD loss: squared (the paper's text) or huber with --huber-delta (the authors' code: smooth L1, delta 1)"""
+    huber_delta: float = 1.0
+    """the Huber loss's delta: quadratic for |TD error| <= delta, linear beyond"""
+    max_grad_norm: float | None = None
+    """clip each update's gradient to this global norm (None: no clipping, as in the paper and the authors' code)"""
+    target_value: Literal["max", "double", "top-mean"] = "max"
+    """the next state's value: max of the target net over the sampled actions (the paper); double: the target
+    net's value at the online net's best sample; top-mean: the mean of the target's top --top-fraction"""
+    top_fraction: float = 0.01
+    """with --target-value top-mean: the share of sampled actions averaged (the authors' quantile: 1%)"""
+    replay_action: Literal["chosen", "executed"] = "chosen"
+    """the failed leg's action in the replay: the one the policy chose, or the one executed (zero torque, as
+    the authors' code stores)"""
     exploration_noise: float = 0.05
     """standard deviation of the Gaussian noise added to the greedy action"""
 
@@ -135,6 +160,10 @@ RESUMABLE_CHANGES = {
     "log_every",
 }
 RESUMABLE_CHANGES |= {"save_model", "capture_video", "checkpoint_every", "total_episodes"}
+# Options a branch from a malfunction.pt may change besides those: what happens after the malfunction.
+BRANCH_CHANGES = {"algo", "relational_graph", "malfunction_mode", "malfunction_agent", "branch_from"}
+BRANCH_CHANGES |= {"malfunction_checkpoint", "replay_action", "run_name", "exp_name"}
+SCRIPT = os.path.basename(__file__)
 
 
 def check_args(args: Args) -> None:
@@ -159,6 +188,14 @@ def check_args(args: Args) -> None:
         raise ValueError(f"--exploration-noise must be >= 0, got {args.exploration_noise}")
     if args.resume and not args.run_name:
         raise ValueError("--resume needs --run-name (the run directory to continue)")
+    if args.huber_delta <= 0:
+        raise ValueError(f"--huber-delta must be > 0, got {args.huber_delta}")
+    if args.max_grad_norm is not None and args.max_grad_norm <= 0:
+        raise ValueError(f"--max-grad-norm must be > 0 (or None for no clipping), got {args.max_grad_norm}")
+    if not 0 < args.top_fraction <= 1:
+        raise ValueError(f"--top-fraction must lie in (0, 1], got {args.top_fraction}")
+    if args.tau_every_step and args.tau_per == "update":
+        raise ValueError("--tau-every-step applies to --tau-per env-step only")
 
 
 def make_env(args: Args, render_mode: str | None = None):
@@ -258,6 +295,26 @@ def load_checkpoint(path: str) -> dict:
         raise ValueError(f"corrupt checkpoint {path} ({type(e).__name__}); nothing was modified") from None
 
 
+def differing_options(saved: dict, args: Args, allowed: set) -> str:
+    """'--a 1 (saved 2), ...' for the options that differ from the checkpoint's and may not."""
+    keys = [k for k, v in saved.items() if k not in allowed and hasattr(args, k) and getattr(args, k) != v]
+    return ", ".join(f"--{k.replace('_', '-')} {getattr(args, k)} (saved: {saved[k]})" for k in keys)
+
+
+def check_branch(ckpt: dict, path: str, args: Args) -> None:
+    """A branch starts from this script's pre-malfunction checkpoint with the same training options."""
+    if ckpt.get("script") != SCRIPT:
+        raise ValueError(f"{path} was not written by {SCRIPT} (script: {ckpt.get('script', 'unknown')})")
+    if "joint_angles" not in ckpt:
+        when = "after the malfunction" if ckpt.get("malfunction", True) else "before the malfunction"
+        raise ValueError(f"{path} is a checkpoint of episode {ckpt['episode']}, {when}; branch from a "
+                         "malfunction.pt (written by --malfunction-checkpoint)")  # fmt: skip
+    if (ckpt["args"]["algo"] == "iqf") != (args.algo == "iqf"):
+        raise ValueError("a branch may switch between mqf and ca-mqf only (IQF trains differently before)")
+    if differ := differing_options(ckpt["args"], args, RESUMABLE_CHANGES | BRANCH_CHANGES):
+        raise ValueError(f"a branch must train as its checkpoint did; differing: {differ}")
+
+
 # ALGO LOGIC: the action basis, the agents' Q-Functionals, their greedy action and the TD loss.
 def multi_indices(act_dim: int, rank: int) -> np.ndarray:
     """All exponent vectors p with sum(p) <= rank, by total degree: (0,0) (1,0) (0,1) (2,0) (1,1) (0,2)."""
@@ -331,16 +388,57 @@ def max_q(coeffs: torch.Tensor, samples: torch.Tensor, basis: Basis) -> torch.Te
     return (coeffs @ basis(samples).T).amax(-1)
 
 
-def td_loss(q_taken, next_max_q, rewards, terminated, gamma: float, mixing: torch.Tensor | None):
-    """Squared TD error. q_taken, next_max_q: (n_agents, B). mixing None: IQF, every agent regresses its
-    own Q on the team reward; else Q_tot = sum_j mixing_j Q_j (MQF: all ones, CA-MQF: graph column sums)
-    and the target mixes each agent's max, which is the max of Q_tot since the mixing weights are >= 0."""
+def target_rate(tau: float, tau_per: str, train_frequency: int) -> float:
+    """The soft-update rate per learning update: tau (--tau-per update, the authors' code) or, for tau per
+    env step (the paper's text), tau compounded over the train_frequency steps between updates."""
+    return 1 - (1 - tau) ** train_frequency if tau_per == "env-step" else tau
+
+
+def clip_gradients(parameters, max_norm: float | None) -> torch.Tensor:
+    """The gradients' global L2 norm before clipping; with max_norm, gradients are scaled by
+    min(1, max_norm / norm); without, they are left untouched."""
+    parameters = list(parameters)
+    norm = nn.utils.get_total_norm([p.grad for p in parameters])
+    if max_norm is not None:
+        nn.utils.clip_grads_with_norm_(parameters, max_norm, norm)
+    return norm
+
+
+def next_value(target_coeffs, online_coeffs, samples, basis: Basis, kind: str, top_fraction: float):
+    """V(s') per agent, (n_agents, B), from the N sampled actions' target values Q'(s', a_k).
+    max: max_k Q'(s', a_k), biased upward by the noise in Q' (and MQF sums four such maxima);
+    double: Q'(s', a*) with a* = argmax_k Q(s', a_k) of the online net (van Hasselt et al., 2016);
+    top-mean: the mean of the largest ceil(top_fraction N) values Q'(s', a_k), a softer maximum."""
+    if kind == "max":
+        return max_q(target_coeffs, samples, basis)
+    features = basis(samples).T
+    values = target_coeffs @ features  # (n_agents, B, N)
+    if kind == "double":
+        best = (online_coeffs @ features).argmax(-1, keepdim=True)
+        return values.gather(-1, best).squeeze(-1)
+    k = max(1, math.ceil(top_fraction * values.shape[-1]))
+    return values.topk(k, dim=-1).values.mean(-1)
+
+
+def td_terms(q_taken, next_v, rewards, terminated, gamma: float, mixing: torch.Tensor | None):
+    """The regressed value and its TD target. q_taken, next_v: (n_agents, B). mixing None: IQF, every
+    agent regresses its own Q on the team reward, both (n_agents, B); else Q_tot = sum_j mixing_j Q_j (MQF:
+    all ones, CA-MQF: graph column sums) on r + gamma sum_j mixing_j V_j(s'), both (B,): with weights >= 0
+    the mix of each agent's max is the max of Q_tot."""
     not_done = 1.0 - terminated
     if mixing is None:
-        target = rewards + gamma * not_done * next_max_q
-        return ((target - q_taken) ** 2).mean(1).sum()
-    target = rewards + gamma * not_done * (mixing @ next_max_q)
-    return ((target - mixing @ q_taken) ** 2).mean()
+        return q_taken, rewards + gamma * not_done * next_v
+    return mixing @ q_taken, rewards + gamma * not_done * (mixing @ next_v)
+
+
+def td_loss(q, target, kind: str = "squared", delta: float = 1.0) -> torch.Tensor:
+    """Squared or Huber TD error, mean over the batch, summed over IQF's agents (q, target: (n_agents, B))
+    or of the one Q_tot (B,). Huber: (q-y)^2/2 for |q-y| <= delta, else delta (|q-y| - delta/2)."""
+    if kind == "squared":
+        err = (target - q) ** 2
+    else:
+        err = F.huber_loss(q, target, reduction="none", delta=delta)
+    return err.mean(-1).sum() if q.dim() == 2 else err.mean()
 
 
 if __name__ == "__main__":
@@ -355,19 +453,22 @@ if __name__ == "__main__":
         run_name = args.run_name or f"{env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
         run_dir = os.path.join("runs", run_name)
         ckpt_path, eval_path = os.path.join(run_dir, "checkpoint.pt"), os.path.join(run_dir, "eval.jsonl")
-        if args.resume:
-            ckpt = load_checkpoint(ckpt_path)
-            for k, v in ckpt["args"].items():
-                if k not in RESUMABLE_CHANGES and getattr(args, k) != v:
-                    raise ValueError(
-                        f"the checkpoint was written with --{k.replace('_', '-')} {v}, not {getattr(args, k)}"
-                    )
-            eval_rows = open(eval_path).readlines() if os.path.exists(eval_path) else []
+        source_dir = os.path.dirname(args.branch_from) if args.branch_from and not args.resume else run_dir
+        if args.resume or args.branch_from:
+            ckpt = load_checkpoint(ckpt_path if args.resume else args.branch_from)
+            if args.resume and (differ := differing_options(ckpt["args"], args, RESUMABLE_CHANGES)):
+                raise ValueError(f"the checkpoint was written with other options: {differ}")
+            if not args.resume:
+                check_branch(ckpt, args.branch_from, args)
+            source_eval = os.path.join(source_dir, "eval.jsonl")
+            eval_rows = open(source_eval).readlines() if os.path.exists(source_eval) else []
             if len(eval_rows) < ckpt["eval_lines"]:
                 raise ValueError(
-                    f"{eval_path} has fewer rows than its checkpoint recorded ({ckpt['eval_lines']})"
+                    f"{source_eval} has fewer rows than its checkpoint recorded ({ckpt['eval_lines']})"
                 )
-        elif any(os.path.exists(os.path.join(run_dir, f)) for f in ("checkpoint.pt", "summary.json")):
+        if not args.resume and any(
+            os.path.exists(os.path.join(run_dir, f)) for f in ("checkpoint.pt", "summary.json")
+        ):
             raise ValueError(f"{run_dir} already holds a run; use --resume or another --run-name")
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
@@ -389,7 +490,8 @@ if __name__ == "__main__":
     target.load_state_dict(qf.state_dict())
     optimizer = torch.optim.Adam(qf.parameters(), lr=args.learning_rate, fused=True)
     nets, optimizers = {"qf": qf, "target": target}, {"qf": optimizer}
-    tau_per_update = 1 - (1 - args.tau) ** args.train_frequency
+    tau_per_update = target_rate(args.tau, args.tau_per, args.train_frequency)
+    failed = env.agents.index(args.malfunction_agent)
 
     def mixing_weights(malfunction: bool) -> torch.Tensor | None:
         if args.algo == "iqf":
@@ -413,7 +515,7 @@ if __name__ == "__main__":
 
     memory = ReplayMemory(args.buffer_size, n_agents, env.obs_dim, act_dim)
     global_step, episode, n_updates, eval_lines, window, tests, prior_wall = 0, 0, 0, 0, [], {}, 0.0
-    if args.resume:
+    if args.resume or args.branch_from:
         for k, net in nets.items():
             net.load_state_dict(ckpt["nets"][k])
         for k, opt in optimizers.items():
@@ -427,8 +529,13 @@ if __name__ == "__main__":
         global_step, episode, n_updates = ckpt["global_step"], ckpt["episode"], ckpt["n_updates"]
         eval_lines, window, tests = ckpt["eval_lines"], ckpt["window"], ckpt["tests"]
         prior_wall = ckpt["wall_time_s"]
+        os.makedirs(run_dir, exist_ok=True)
         with open(eval_path, "w") as f:  # rows written after the checkpoint are redone
             f.writelines(eval_rows[:eval_lines])
+        if not args.resume:  # a branch shows its pre-malfunction curves too (the writer purges what follows)
+            for name in os.listdir(source_dir):
+                if name.startswith("events.out.tfevents."):
+                    shutil.copy(os.path.join(source_dir, name), run_dir)
     render_env = None  # built at the first captured video
 
     def apply_malfunction(lock_angles=None) -> None:
@@ -439,9 +546,11 @@ if __name__ == "__main__":
                 e.set_malfunction(args.malfunction_agent, args.malfunction_mode, lock_angles=env.lock_angles)
 
     malfunction = episode >= args.malfunction_episode
-    mixing = mixing_weights(malfunction)
-    if malfunction:
+    if args.branch_from and not args.resume:  # the leg fails where the branched run's did
+        apply_malfunction(ckpt["joint_angles"][args.malfunction_agent])
+    elif malfunction:
         apply_malfunction(ckpt["lock_angles"])
+    mixing = mixing_weights(malfunction)
 
     os.makedirs(run_dir, exist_ok=True)
     config = vars(args) | {"method": METHODS[args.algo], "env_id": env_id, "agents": list(env.agents)}
@@ -453,7 +562,7 @@ if __name__ == "__main__":
 
         wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
                    config=config, name=run_name, save_code=True, resume="allow")  # fmt: skip
-    writer = SummaryWriter(run_dir, purge_step=global_step if args.resume else None)
+    writer = SummaryWriter(run_dir, purge_step=global_step if args.resume or args.branch_from else None)
     writer.add_text(
         "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in config.items())
     )
@@ -496,6 +605,22 @@ if __name__ == "__main__":
         timing["eval"] += time.perf_counter() - tick
         return row
 
+    def training_state() -> dict:
+        """Everything a resumed (or branched) run needs to continue exactly where this one is."""
+        rng_states = {
+            "python": random.getstate(),
+            "numpy": rng.bit_generator.state,
+            "torch": torch.get_rng_state(),
+        }
+        rng_states["cuda"] = torch.cuda.get_rng_state_all() if device.type == "cuda" else None
+        return {
+            "nets": {k: v.state_dict() for k, v in nets.items()}, "script": SCRIPT, "args": vars(args),
+            "optimizers": {k: v.state_dict() for k, v in optimizers.items()}, "malfunction": malfunction,
+            "memory": memory.state_dict(), "rng": rng_states, "global_step": global_step, "episode": episode,
+            "n_updates": n_updates, "eval_lines": eval_lines, "window": window, "tests": tests,
+            "wall_time_s": prior_wall + time.time() - start_time,
+        }  # fmt: skip
+
     obs, _ = env.reset(seed=episode_seed(args.seed, 0, episode))
     ep_return = 0.0
     while episode < args.total_episodes:
@@ -506,7 +631,11 @@ if __name__ == "__main__":
         t1 = time.perf_counter()
         next_obs, reward, terminated, truncated, info = env.step(actions)
         t2 = time.perf_counter()
-        memory.add(obs, actions, reward, next_obs, terminated)  # a truncated episode still bootstraps
+        stored = actions
+        if malfunction and args.replay_action == "executed":  # ALGO LOGIC: the failed leg's torque was zero
+            stored = actions.copy()
+            stored[failed] = 0.0
+        memory.add(obs, stored, reward, next_obs, terminated)  # a truncated episode still bootstraps
         obs, ep_return, global_step = next_obs, ep_return + reward, global_step + 1
 
         # ALGO LOGIC: learn (one shared minibatch of transitions for all agents)
@@ -514,17 +643,28 @@ if __name__ == "__main__":
             b = memory.batch(rng.integers(0, memory.size, args.batch_size), device)
             with torch.no_grad():  # one fresh action sample per update, shared by the whole batch
                 samples = torch.empty(args.n_action_samples, act_dim, device=device).uniform_(-1, 1)
-                next_max_q = max_q(target(b["next_obs"]), samples, basis)
+                online_next = qf(b["next_obs"]) if args.target_value == "double" else None
+                next_v = next_value(target(b["next_obs"]), online_next, samples, basis, args.target_value,
+                                    args.top_fraction)  # fmt: skip
             q_taken = (qf(b["obs"]) * basis(b["actions"])).sum(-1)
-            loss = td_loss(q_taken, next_max_q, b["rewards"], b["terminated"], args.gamma, mixing)
+            q, y = td_terms(q_taken, next_v, b["rewards"], b["terminated"], args.gamma, mixing)
+            loss = td_loss(q, y, args.td_loss, args.huber_delta)
             optimizer.zero_grad()
             loss.backward()
+            diagnose = (n_updates + 1) % 100 == 0
+            if args.max_grad_norm is not None or diagnose:
+                grad_norm = clip_gradients(qf.parameters(), args.max_grad_norm)
             optimizer.step()
             n_updates += 1
             if not args.tau_every_step:
                 soft_update(target, qf, tau_per_update)
-            if n_updates % 100 == 0:
+            if diagnose:  # a runaway Q shows in q_taken_mean and grad_norm long before the returns fall
                 writer.add_scalar("losses/td_loss", loss.item(), global_step)
+                writer.add_scalar("losses/td_loss_mse", td_loss(q.detach(), y).item(), global_step)
+                writer.add_scalar("losses/q_taken_mean", q.mean().item(), global_step)
+                writer.add_scalar("losses/target_mean", y.mean().item(), global_step)
+                writer.add_scalar("losses/reward_mean", b["rewards"].mean().item(), global_step)
+                writer.add_scalar("losses/grad_norm", grad_norm.item(), global_step)
         if args.tau_every_step:
             soft_update(target, qf, args.tau)
         timing["act"], timing["env"] = timing["act"] + t1 - t0, timing["env"] + t2 - t1
@@ -545,22 +685,15 @@ if __name__ == "__main__":
         if episode % args.eval_every == 0 or episode == args.malfunction_episode:
             window = []
         if episode == args.malfunction_episode:
+            if args.malfunction_checkpoint:  # the point where MQF and CA-MQF (or two leg modes) part ways
+                joint_angles = {a: env.joint_angles(a) for a in env.agents}
+                save_checkpoint(
+                    os.path.join(run_dir, "malfunction.pt"), training_state() | {"joint_angles": joint_angles}
+                )
             apply_malfunction()
             malfunction, mixing = True, mixing_weights(True)  # ALGO LOGIC: the relational graph switches
         if args.checkpoint_every and episode % args.checkpoint_every == 0 and episode < args.total_episodes:
-            rng_states = {
-                "python": random.getstate(),
-                "numpy": rng.bit_generator.state,
-                "torch": torch.get_rng_state(),
-            }
-            rng_states["cuda"] = torch.cuda.get_rng_state_all() if device.type == "cuda" else None
-            save_checkpoint(ckpt_path, {
-                "nets": {k: v.state_dict() for k, v in nets.items()},
-                "optimizers": {k: v.state_dict() for k, v in optimizers.items()},
-                "args": vars(args), "memory": memory.state_dict(), "rng": rng_states, "lock_angles": env.lock_angles,
-                "global_step": global_step, "episode": episode, "n_updates": n_updates, "eval_lines": eval_lines,
-                "window": window, "tests": tests, "wall_time_s": prior_wall + time.time() - start_time,
-            })  # fmt: skip
+            save_checkpoint(ckpt_path, training_state() | {"lock_angles": env.lock_angles})
         if episode % args.log_every == 0 or episode == args.total_episodes:
             elapsed = max(time.time() - start_time, 1e-9)
             sps, eps = (global_step - start_step) / elapsed, (episode - start_episode) / elapsed

@@ -15,11 +15,15 @@ from iqf_mqf_ca import (
     Basis,
     ReplayMemory,
     StackedQFunctionals,
+    clip_gradients,
     greedy_actions,
     max_q,
     multi_indices,
+    next_value,
     soft_update,
+    target_rate,
     td_loss,
+    td_terms,
 )
 from relational import graph_pair
 
@@ -140,7 +144,7 @@ def test_ca_weighting_equals_the_column_sum_formula():
     next_tot = sum(W[i, j] * next_q[j] for i in range(4) for j in range(4))
     expected = ((rewards + 0.9 * (1 - terminated) * next_tot - q_tot) ** 2).mean()
     mixing = torch.as_tensor(after.coefficients, dtype=torch.float32)
-    assert td_loss(q, next_q, rewards, terminated, 0.9, mixing).item() == pytest.approx(
+    assert td_loss(*td_terms(q, next_q, rewards, terminated, 0.9, mixing)).item() == pytest.approx(
         expected.item(), rel=1e-5
     )
 
@@ -151,7 +155,7 @@ def test_iqf_agents_learn_independently_and_mqf_couples_them():
     next_q, rewards, terminated = torch.randn(4, 8), torch.randn(8), torch.zeros(8)
 
     def grad_of_agent0(q_values, mixing):
-        td_loss(q_values, next_q, rewards, terminated, 0.99, mixing).backward()
+        td_loss(*td_terms(q_values, next_q, rewards, terminated, 0.99, mixing)).backward()
         return q.grad[0].clone()
 
     for mixing in (None, torch.ones(4)):  # IQF, MQF
@@ -162,7 +166,7 @@ def test_iqf_agents_learn_independently_and_mqf_couples_them():
         g_shifted = grad_of_agent0(shifted, mixing)
         assert torch.equal(g, g_shifted) == (mixing is None)
     # IQF's target: r + gamma * (agent's own max), per agent
-    loss = td_loss(q.detach(), next_q, rewards, terminated, 0.5, None)
+    loss = td_loss(*td_terms(q.detach(), next_q, rewards, terminated, 0.5, None))
     assert loss.item() == pytest.approx((((rewards + 0.5 * next_q) - q.detach()) ** 2).mean(1).sum().item())
 
 
@@ -180,7 +184,7 @@ def test_learning_finds_each_agents_best_action_from_the_team_reward(mixing):
         actions = torch.empty(4, 256, 2).uniform_(-1, 1)
         rewards = -((actions - peaks[:, None]) ** 2).sum(-1).sum(0)  # one team reward per sample
         q_taken = (qf(obs) * basis(actions)).sum(-1)
-        loss = td_loss(q_taken, torch.zeros(4, 256), rewards, torch.zeros(256), 0.0, mixing)
+        loss = td_loss(*td_terms(q_taken, torch.zeros(4, 256), rewards, torch.zeros(256), 0.0, mixing))
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
@@ -219,6 +223,56 @@ def test_compounded_soft_update_equals_one_update_per_step():
     soft_update(target, online, 1 - (1 - 0.01) ** 10)
     for a, b in zip(stepwise.parameters(), target.parameters(), strict=True):
         assert torch.allclose(a, b, atol=1e-6)
+
+
+def test_target_rate_per_env_step_compounds_and_per_update_does_not():
+    assert target_rate(0.01, "update", 10) == 0.01  # the authors' code
+    assert target_rate(0.01, "env-step", 10) == pytest.approx(0.0956179, abs=1e-7)  # 1 - 0.99^10
+    assert target_rate(0.01, "env-step", 1) == pytest.approx(0.01)
+
+
+def test_squared_and_huber_td_losses_by_hand():
+    q, y = torch.tensor([0.0, 0.0]), torch.tensor([0.5, 3.0])
+    assert td_loss(q, y).item() == pytest.approx((0.25 + 9) / 2)
+    # Huber, delta 1: 0.5 * 0.5^2 inside, 1 * (3 - 0.5) outside; delta 2: 0.5 * 0.25 and 2 * (3 - 1)
+    assert td_loss(q, y, "huber", 1.0).item() == pytest.approx((0.125 + 2.5) / 2)
+    assert td_loss(q, y, "huber", 2.0).item() == pytest.approx((0.125 + 4.0) / 2)
+    # IQF: (n_agents, B), the agents' mean losses are summed
+    q2, y2 = torch.zeros(2, 2), torch.tensor([[0.5, 3.0], [1.0, -1.0]])
+    assert td_loss(q2, y2, "huber").item() == pytest.approx((0.125 + 2.5) / 2 + (0.5 + 0.5) / 2)
+    assert td_loss(q2, y2).item() == pytest.approx(9.25 / 2 + 1.0)
+
+
+def test_td_terms_by_hand():
+    q_taken = torch.tensor([[1.0, 2.0], [3.0, 4.0]])  # (2 agents, B=2)
+    next_v = torch.tensor([[10.0, 20.0], [30.0, 40.0]])
+    rewards, terminated = torch.tensor([1.0, -1.0]), torch.tensor([0.0, 1.0])
+    q, y = td_terms(q_taken, next_v, rewards, terminated, 0.5, None)  # IQF: per agent
+    assert q.tolist() == q_taken.tolist() and y.tolist() == [[6.0, -1.0], [16.0, -1.0]]
+    q, y = td_terms(q_taken, next_v, rewards, terminated, 0.5, torch.tensor([1.0, 0.25]))  # CA
+    assert q.tolist() == [1 + 0.75, 2 + 1.0] and y.tolist() == [1 + 0.5 * (10 + 7.5), -1.0]
+
+
+def test_next_value_max_double_and_top_mean_by_hand():
+    basis = Basis("polynomial", 1, 1)  # features (1, a)
+    samples = torch.tensor([[-1.0], [0.0], [1.0]])
+    target_coeffs = torch.tensor([[[0.0, 2.0]]])  # Q'(s', a) = 2a: values -2, 0, 2
+    online_coeffs = torch.tensor([[[0.0, -1.0]]])  # the online net prefers a = -1
+    assert next_value(target_coeffs, None, samples, basis, "max", 0.01).item() == 2.0
+    assert next_value(target_coeffs, online_coeffs, samples, basis, "double", 0.01).item() == -2.0
+    assert next_value(target_coeffs, None, samples, basis, "top-mean", 0.5).item() == 1.0  # top 2 of 3
+    assert next_value(target_coeffs, None, samples, basis, "top-mean", 0.01).item() == 2.0  # at least one
+
+
+def test_clip_gradients_by_hand():
+    w = torch.nn.Parameter(torch.zeros(2))
+    w.grad = torch.tensor([3.0, 4.0])
+    assert clip_gradients([w], None).item() == pytest.approx(5.0) and w.grad.tolist() == [3.0, 4.0]
+    assert clip_gradients([w], 1.0).item() == pytest.approx(5.0)
+    assert w.grad.tolist() == pytest.approx([0.6, 0.8], rel=1e-5)
+    assert clip_gradients([w], 10.0).item() == pytest.approx(1.0) and w.grad.tolist() == pytest.approx(
+        [0.6, 0.8]
+    )
 
 
 # --- the experiment -------------------------------------------------------------------------------------
@@ -292,13 +346,73 @@ def test_resume_equals_uninterrupted(ca_run, tmp_path, run_main):
     with open(run_dir / "eval.jsonl", "a") as f:
         f.write('{"kind": "eval", "episode": 999, "stale": "written after the checkpoint"}\n')
     code, err = run_main("iqf_mqf_ca.py", tmp_path, *CA, "--algo", "iqf", "--resume", *TINY)
-    assert code == 2 and "checkpoint was written with --algo ca-mqf, not iqf" in err
+    assert code == 2 and "written with other options: --algo iqf (saved: ca-mqf)" in err
     run(tmp_path, *CA, "--save-model", "--resume", *TINY)
     assert read_rows(run_dir) == read_rows(ca_run / "runs" / "a")
     resumed = torch.load(run_dir / "model.pt", weights_only=False)["qf"]
     original = torch.load(ca_run / "runs" / "a" / "model.pt", weights_only=False)["qf"]
     assert all(torch.equal(resumed[k], original[k]) for k in original)
     assert json.loads((run_dir / "summary.json").read_text())["before"] == read_rows(run_dir)[1]
+
+
+def test_diagnostics_reach_tensorboard(tmp_path):
+    """Every 100 updates: the loss, its squared-error equivalent, Q_tot, the target, the reward, the norm."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    run(tmp_path, "--algo", "mqf", "--run-name", "d", "--td-loss", "huber", *TINY, "--train-frequency", "1")
+    events = EventAccumulator(str(tmp_path / "runs" / "d"))
+    events.Reload()
+    tags = ("td_loss", "td_loss_mse", "q_taken_mean", "target_mean", "reward_mean", "grad_norm")
+    for tag in tags:
+        values = [e.value for e in events.Scalars(f"losses/{tag}")]
+        assert len(values) == 1 and np.isfinite(values[0])
+    huber, mse = events.Scalars("losses/td_loss")[0].value, events.Scalars("losses/td_loss_mse")[0].value
+    assert huber <= mse / 2 + 1e-6  # Huber (delta 1) never exceeds half the squared error
+
+
+def test_executed_replay_action_is_zero_for_the_failed_leg(tmp_path):
+    run(tmp_path, "--algo", "ca-mqf", "--run-name", "e", "--replay-action", "executed", *TINY)
+    ckpt = torch.load(tmp_path / "runs" / "e" / "checkpoint.pt", weights_only=False)  # at episode 4
+    actions, steps = ckpt["memory"]["actions"], 3 * 30  # three healthy 30-step episodes first
+    assert ckpt["episode"] == 4 and actions.shape[1] == 4 * 30  # no flip in these short episodes
+    assert (actions[1, steps:] == 0).all() and (actions[1, :steps] != 0).all()
+    assert (actions[[0, 2, 3], steps:] != 0).all()
+
+
+def test_branching_mqf_and_ca_mqf_from_one_checkpoint_equals_the_full_runs(ca_run, tmp_path):
+    """One MQF run writes malfunction.pt; CA-MQF and MQF branched from it log what full runs log."""
+    lock = ["--malfunction-mode", "lock"]
+    run(tmp_path, "--algo", "mqf", "--run-name", "mqf", "--malfunction-checkpoint", *lock, *TINY)
+    branch = ["--branch-from", "runs/mqf/malfunction.pt", *lock, *TINY]
+    run(tmp_path, "--algo", "ca-mqf", "--run-name", "b_ca", *branch)
+    run(tmp_path, "--algo", "mqf", "--run-name", "b_mqf", *branch)
+    assert read_rows(tmp_path / "runs" / "b_ca") == read_rows(ca_run / "runs" / "a")
+    assert read_rows(tmp_path / "runs" / "b_mqf") == read_rows(tmp_path / "runs" / "mqf")
+    full = json.loads((tmp_path / "runs" / "mqf" / "summary.json").read_text())
+    branched = json.loads((tmp_path / "runs" / "b_mqf" / "summary.json").read_text())
+    assert branched["before"] == full["before"] and branched["after"] == full["after"]
+
+
+def test_bad_branches_are_refused_and_write_nothing(ca_run, run_main, tmp_path):
+    shutil.copytree(ca_run / "runs", tmp_path / "runs")
+    later = str(tmp_path / "runs" / "a" / "checkpoint.pt")  # episode 4, after the malfunction at 3
+    code, err = run_main("iqf_mqf_ca.py", tmp_path, *CA[:-1], "b", "--branch-from", later, *TINY)
+    assert code == 2 and "episode 4, after the malfunction" in err.strip().splitlines()[-1]
+    foreign = tmp_path / "maddpg.pt"
+    torch.save({"script": "maddpg.py", "args": {}, "episode": 3}, foreign)
+    code, err = run_main("iqf_mqf_ca.py", tmp_path, "--run-name", "b", "--branch-from", str(foreign), *TINY)
+    assert code == 2 and "was not written by iqf_mqf_ca.py (script: maddpg.py)" in err
+    run(tmp_path, "--algo", "mqf", "--run-name", "m", "--malfunction-checkpoint", *TINY)
+    point = str(tmp_path / "runs" / "m" / "malfunction.pt")
+    code, err = run_main(
+        "iqf_mqf_ca.py", tmp_path, "--run-name", "b", "--branch-from", point, "--agent-conf", "2x4", *TINY
+    )
+    assert code == 2 and "differing: --agent-conf 2x4 (saved: 4x2)" in err
+    code, err = run_main(
+        "iqf_mqf_ca.py", tmp_path, "--algo", "iqf", "--run-name", "b", "--branch-from", point, *TINY
+    )
+    assert code == 2 and "between mqf and ca-mqf only" in err
+    assert not (tmp_path / "runs" / "b").exists()
 
 
 # --- bad input: a one-line error, exit 2, nothing written --------------------------------------------------
@@ -314,6 +428,11 @@ def test_resume_equals_uninterrupted(ca_run, tmp_path, run_main):
         (["--malfunction-mode", "melt"], "unknown --malfunction-mode 'melt'"),
         (["--resume"], "--resume needs --run-name"),
         (["--resume", "--run-name", "missing"], "no checkpoint to resume from"),
+        (["--huber-delta", "0"], "--huber-delta must be > 0"),
+        (["--max-grad-norm", "-1"], "--max-grad-norm must be > 0"),
+        (["--top-fraction", "1.5"], "--top-fraction must lie in (0, 1]"),
+        (["--tau-per", "update", "--tau-every-step"], "--tau-every-step applies to --tau-per env-step only"),
+        (["--branch-from", "nowhere.pt"], "no checkpoint to resume from at nowhere.pt"),
     ],
 )
 def test_bad_input_exits_2_with_one_line(run_main, tmp_path, args, message):

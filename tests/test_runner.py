@@ -28,6 +28,10 @@ if "--sleep" in argv:  # a long run: checkpointed, then busy
     open(os.path.join(d, "checkpoint.pt"), "w").write("x")
     open(os.path.join(d, "pid"), "w").write(str(os.getpid()))
     time.sleep(float(argv[argv.index("--sleep") + 1]))
+if "--branch-from" in argv and not os.path.exists(argv[argv.index("--branch-from") + 1]):
+    print("error: no branch point", file=sys.stderr); sys.exit(4)
+if "--malfunction-checkpoint" in argv:
+    open(os.path.join(d, "malfunction.pt"), "w").write("x")
 if "--fail" in argv:
     print("error: asked to fail", file=sys.stderr); sys.exit(3)
 with open(os.path.join(d, "argv.json"), "w") as f:
@@ -85,13 +89,40 @@ def test_protocol_presets(fake):
     ant = runner.plan(
         runner.Args(protocol="ant", scripts_dir=str(fake), workdir=str(fake)), ["--total-episodes", "600"]
     )
-    assert [j.name for j in ant if j.name.endswith("__1")] == [
-        "ant__iqf__1",
-        "ant__mqf__1",
-        "ant__ca-mqf__1",
-        "ant__maddpg__1",
+    # Seed by seed, MQF first (CA-MQF branches from it), MADDPG (the slowest) after all the QF runs.
+    assert [j.name for j in ant] == [
+        f"ant__{m}__{s}" for s in (1, 2, 3) for m in ("mqf", "ca-mqf", "iqf")
+    ] + [f"ant__maddpg__{s}" for s in (1, 2, 3)]
+    cmds = {j.name: j.cmd for j in ant}
+    assert cmds["ant__mqf__2"][2:5] == ["--algo", "mqf", "--malfunction-checkpoint"] and len(ant) == 12
+    assert cmds["ant__ca-mqf__2"][2:6] == [
+        "--algo",
+        "ca-mqf",
+        "--branch-from",
+        "runs/ant__mqf__2/malfunction.pt",
     ]
-    assert {j.name: j.cmd for j in ant}["ant__mqf__2"][2:4] == ["--algo", "mqf"] and len(ant) == 12
+    assert [(j.after, j.wait_for) for j in ant if j.name == "ant__ca-mqf__3"] == [
+        ("ant__mqf__3", "runs/ant__mqf__3/malfunction.pt")
+    ]
+
+
+def test_a_branch_starts_once_its_malfunction_checkpoint_exists(fake, capsys):
+    args = runner.Args(protocol="ant", scripts_dir=str(fake), workdir=str(fake), seeds=[1, 2], workers=2)
+    assert runner.main(args, ["--total-episodes", "600"]) == 0  # the fake exits 4 if started too early
+    assert argv_of(fake, "ant__ca-mqf__2")[2:4] == ["--branch-from", "runs/ant__mqf__2/malfunction.pt"]
+    assert "FAILED" not in capsys.readouterr().out
+
+
+def test_a_branch_whose_checkpoint_never_comes_fails_without_running(fake, capsys):
+    jobs = [
+        runner.Job(
+            "b", [sys.executable, str(fake / "fake.py"), "--run-name", "b"], "fresh", "a", "runs/a/x.pt"
+        )
+    ]
+    jobs.insert(0, runner.Job("a", [sys.executable, str(fake / "fake.py"), "--run-name", "a"], "fresh"))
+    assert runner.dispatch_local(jobs, args_for(fake, workers=2)) == {"a": 0, "b": 1}
+    assert "FAILED: b  [runs/a/x.pt was never written]" in capsys.readouterr().out
+    assert not (fake / "runs" / "b").exists()
 
 
 def test_local_backend_skips_complete_resumes_checkpointed(fake, capsys):

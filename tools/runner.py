@@ -8,7 +8,9 @@
     python tools/runner.py --protocol gridworld --backend slurm # write slurm/array-<time>.sbatch + commands
     python tools/runner.py --protocol gridworld --backend ray --ray-address auto   # an existing Ray cluster
 
-Everything after "--" is passed to every command. Each run gets a deterministic --run-name
+Everything after "--" is passed to every command. In the ant protocol CA-MQF branches from MQF's
+runs/ant__mqf__<seed>/malfunction.pt (the two are identical until the graph switches) and starts once
+that file exists. Each run gets a deterministic --run-name
 (<prefix>__<label>__<seed>, e.g. gridworld__ca-vdn__3) and its stdout+stderr go to
 runs/<run_name>/stdout.log (appended, so a resumed run keeps its earlier output). A run whose
 runs/<run_name>/summary.json exists is complete and skipped; one with a checkpoint.pt but no summary
@@ -26,7 +28,7 @@ import subprocess
 import sys
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -89,12 +91,16 @@ PROTOCOLS = {
             ("ca-vdn", "vdn_ca.py", ["--relational-graph", "green_priority"]),
         ],
     },
+    # MQF and CA-MQF are identical until the graph switches: CA-MQF branches from MQF's malfunction.pt
+    # (BRANCH:mqf), so one pre-malfunction training serves both. Seed by seed, the slow MADDPG last.
     "ant": {
         "seeds": [1, 2, 3],
+        "seed_major": True,
+        "late": ["maddpg"],
         "runs": [
+            ("mqf", "iqf_mqf_ca.py", ["--algo", "mqf", "--malfunction-checkpoint"]),
+            ("ca-mqf", "iqf_mqf_ca.py", ["--algo", "ca-mqf", "--branch-from", "BRANCH:mqf"]),
             ("iqf", "iqf_mqf_ca.py", ["--algo", "iqf"]),
-            ("mqf", "iqf_mqf_ca.py", ["--algo", "mqf"]),
-            ("ca-mqf", "iqf_mqf_ca.py", ["--algo", "ca-mqf"]),
             ("maddpg", "maddpg.py", []),
         ],
     },
@@ -108,6 +114,8 @@ class Job:
     name: str
     cmd: list[str]
     state: str  # "fresh", "resume" or "complete"
+    after: str | None = None  # the run whose malfunction.pt this one branches from
+    wait_for: str | None = None  # that file, relative to the workdir: the run starts once it exists
 
 
 def parse_grid(entries: list[str]) -> list[list[tuple[str, str]]]:
@@ -159,25 +167,40 @@ def plan(args: Args, extra: list[str]) -> list[Job]:
             raise ValueError(f"training script not found: {script}")
     runs_dir = Path(args.workdir) / "runs"
     jobs, names = [], set()
+
+    def run_name(label: str, combo, seed: int) -> str:
+        tag = "-".join([label] + [v.replace("/", "_").replace(" ", "_") for _, v in combo])
+        return "__".join(p for p in (prefix, tag, str(seed)) if p)
+
     for (label, script, opts), combo, seed in itertools.product(methods, parse_grid(args.grid), seeds):
         grid_opts = [x for key, value in combo for x in (f"--{key}", value)]
-        tag = "-".join([label] + [v.replace("/", "_").replace(" ", "_") for _, v in combo])
-        name = "__".join(p for p in (prefix, tag, str(seed)) if p)
+        name = run_name(label, combo, seed)
         if name in names:
             raise ValueError(f"two runs would share the run name {name}; use distinct --grid values")
         names.add(name)
         state = run_state(runs_dir / name)
+        after = next((o.split(":", 1)[1] for o in opts if o.startswith("BRANCH:")), None)
+        wait_for = f"runs/{run_name(after, combo, seed)}/malfunction.pt" if after else None
+        opts = [wait_for if o.startswith("BRANCH:") else o for o in opts]
         cmd = [args.python, str(Path(script).resolve()), *opts, *grid_opts, "--seed", str(seed)]
         cmd += ["--run-name", name, *extra] + ["--resume"] * (state == "resume")
-        jobs.append(Job(name, cmd, state))
+        jobs.append(Job(name, cmd, state, after and run_name(after, combo, seed), wait_for))
+    if args.protocol and PROTOCOLS[args.protocol].get("seed_major"):
+        late, labels = PROTOCOLS[args.protocol]["late"], [m[0] for m in methods]
+        order = {j.name: (m[0] in late, s, labels.index(m[0])) for j, (m, _, s) in zip(
+            jobs, itertools.product(methods, parse_grid(args.grid), seeds), strict=True)}  # fmt: skip
+        jobs.sort(key=lambda j: order[j.name])
     return jobs
 
 
 _LOCK, _LIVE, _STOP = threading.Lock(), set(), threading.Event()  # the runs this process started
 
 
-def run_one(cmd: list[str], cwd: str, log_path: str) -> int:
-    """Run one command in cwd, appending its stdout and stderr to log_path; returns the exit code."""
+def run_one(cmd: list[str], cwd: str, log_path: str, wait_for: str | None = None) -> int:
+    """Run one command in cwd, appending its stdout and stderr to log_path; returns the exit code. With
+    wait_for (ray), the command starts once that file exists in cwd."""
+    while wait_for and not (Path(cwd) / wait_for).exists() and not _STOP.wait(10):
+        pass
     Path(log_path).parent.mkdir(parents=True, exist_ok=True)
     with open(log_path, "a") as log:
         log.write(f"# runner {time.strftime('%Y-%m-%d %H:%M:%S')}: {shlex.join(cmd)}\n")
@@ -211,14 +234,36 @@ def last_line(path: Path) -> str:
     return lines[-1] if lines else ""
 
 
+def readiness(job: Job, cwd: Path, todo_names: set[str], results: dict[str, int]) -> bool | None:
+    """True: the run can start; False: its branch point is still to come; None: it never will (the run it
+    branches from ended, or is not being run, without writing its malfunction.pt)."""
+    if job.wait_for is None or (cwd / job.wait_for).exists():
+        return True
+    return False if job.after in todo_names and job.after not in results else None
+
+
 def dispatch_local(todo: list[Job], args: Args) -> dict[str, int]:
-    cwd = str(Path(args.workdir).resolve())
+    """Start the runs in order as workers free up; a branch starts once its malfunction.pt exists."""
+    cwd = Path(args.workdir).resolve()
     pool = ThreadPoolExecutor(max_workers=args.workers)  # the threads only wait on the processes
-    futures = {
-        pool.submit(run_one, j.cmd, cwd, str(Path(cwd) / "runs" / j.name / "stdout.log")): j for j in todo
-    }
+    pending, running, results, names = list(todo), {}, {}, {j.name for j in todo}
     try:
-        return {futures[f].name: report_done(futures[f], f.result(), args) for f in as_completed(futures)}
+        while pending or running:
+            for job in list(pending):
+                state = readiness(job, cwd, names, results)
+                if state is None:
+                    print(f"FAILED: {job.name}  [{job.wait_for} was never written]", flush=True)
+                    results[job.name] = 1
+                    pending.remove(job)
+                elif state and len(running) < args.workers:
+                    log = str(cwd / "runs" / job.name / "stdout.log")
+                    running[pool.submit(run_one, job.cmd, str(cwd), log)] = job
+                    pending.remove(job)
+            done, _ = wait(running, timeout=2, return_when=FIRST_COMPLETED)
+            for f in done:
+                job = running.pop(f)
+                results[job.name] = report_done(job, f.result(), args)
+        return results
     except KeyboardInterrupt:
         pool.shutdown(wait=False, cancel_futures=True)
         stop_all()
@@ -244,7 +289,10 @@ def dispatch_ray(todo: list[Job], args: Args) -> dict[str, int]:
     try:
         task = ray.remote(num_cpus=args.ray_cpus_per_run)(run_one)
         cwd = str(Path(args.workdir).resolve())
-        refs = {task.remote(j.cmd, cwd, str(Path(cwd) / "runs" / j.name / "stdout.log")): j for j in todo}
+        refs = {
+            task.remote(j.cmd, cwd, str(Path(cwd) / "runs" / j.name / "stdout.log"), j.wait_for): j
+            for j in todo
+        }
         results, pending = {}, list(refs)
         try:
             while pending:
@@ -272,7 +320,15 @@ def write_slurm(todo: list[Job], args: Args) -> Path:
     while (out / f"commands-{stamp}.txt").exists():
         stamp += "x"
     commands = out / f"commands-{stamp}.txt"
-    lines = [f"mkdir -p runs/{j.name} && {shlex.join(j.cmd)} >> runs/{j.name}/stdout.log 2>&1" for j in todo]
+    # A branch's task waits for its malfunction.pt (written by another task of the array).
+    wait = {
+        j.name: f"until [ -f {shlex.quote(j.wait_for)} ]; do sleep 60; done && " if j.wait_for else ""
+        for j in todo
+    }
+    lines = [
+        f"{wait[j.name]}mkdir -p runs/{j.name} && {shlex.join(j.cmd)} >> runs/{j.name}/stdout.log 2>&1"
+        for j in todo
+    ]
     commands.write_text("\n".join(lines) + "\n")
     limit = f"%{args.slurm_max_parallel}" if args.slurm_max_parallel > 0 else ""
     directives = [
@@ -326,6 +382,8 @@ def main(args: Args, extra: list[str]) -> int:
     if args.dry_run:
         for j in jobs:
             print(f"# {j.name}: complete, skipped" if j.state == "complete" else shlex.join(j.cmd))
+            if j.wait_for and j.state != "complete":
+                print(f"#   (starts once {j.wait_for} exists)")
         return 0
     if not todo:
         return 0
