@@ -18,12 +18,14 @@ import random
 import sys
 import time
 from dataclasses import dataclass
+from typing import Literal
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering; must precede the mujoco import
 
 import numpy as np
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 import tyro
 from torch.utils.tensorboard import SummaryWriter
 
@@ -105,10 +107,20 @@ class Args:
     learning_starts: int = 10_000
     """env steps of uniformly random actions before learning starts [inferred]"""
     tau: float = 0.01
-    """soft target update rate per env step"""
+    """soft target update rate (see --tau-per)"""
+    tau_per: Literal["env-step", "update"] = "env-step"
+    """where --tau applies: env-step (the paper's text, "at each time-step") or update (the authors' code:
+    once per learning update, i.e. 1/train_frequency as fast)"""
     tau_every_step: bool = False
-    """if toggled, soft-update the target every env step; else once per update with the compounded rate
-    1-(1-tau)^train_frequency, which is the same result since the online network only changes at updates"""
+    """with --tau-per env-step: if toggled, soft-update the target every env step; else once per update with
+    the compounded rate 1-(1-tau)^train_frequency (the same result: the online net only changes at updates)"""
+    td_loss: Literal["squared", "huber"] = "squared"
+    """the critics' TD loss: squared (the paper's text and the authors' MADDPG) or huber with --huber-delta"""
+    huber_delta: float = 1.0
+    """the Huber loss's delta: quadratic for |TD error| <= delta, linear beyond"""
+    replay_action: Literal["chosen", "executed"] = "chosen"
+    """the failed leg's action in the replay: the one its actor chose, or the one executed (zero torque, as
+    the authors' code stores)"""
     exploration_noise: float = 0.1
     """standard deviation of the Gaussian noise added to the actors' actions [inferred]"""
 
@@ -156,6 +168,10 @@ def check_args(args: Args) -> None:
         raise ValueError(f"--exploration-noise must be >= 0, got {args.exploration_noise}")
     if args.resume and not args.run_name:
         raise ValueError("--resume needs --run-name (the run directory to continue)")
+    if args.huber_delta <= 0:
+        raise ValueError(f"--huber-delta must be > 0, got {args.huber_delta}")
+    if args.tau_every_step and args.tau_per == "update":
+        raise ValueError("--tau-every-step applies to --tau-per env-step only")
 
 
 def make_env(args: Args, render_mode: str | None = None):
@@ -315,9 +331,18 @@ def critic_td_target(rewards, terminated, next_q, gamma: float) -> torch.Tensor:
     return rewards + gamma * (1.0 - terminated) * next_q
 
 
-def critic_loss(q_taken: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Each critic's squared TD error, averaged over the batch and summed over the critics."""
-    return ((target - q_taken) ** 2).mean(1).sum()
+def critic_loss(q_taken: torch.Tensor, target: torch.Tensor, kind: str = "squared", delta: float = 1.0):
+    """Each critic's squared (or Huber: (q-y)^2/2 for |q-y| <= delta, else delta (|q-y| - delta/2)) TD
+    error, averaged over the batch and summed over the critics; q_taken, target: (n_agents, B)."""
+    if kind == "squared":
+        return ((target - q_taken) ** 2).mean(1).sum()
+    return F.huber_loss(q_taken, target, reduction="none", delta=delta).mean(1).sum()
+
+
+def target_rate(tau: float, tau_per: str, train_frequency: int) -> float:
+    """The soft-update rate per learning update: tau (--tau-per update, the authors' code) or, for tau per
+    env step (the paper's text), tau compounded over the train_frequency steps between updates."""
+    return 1 - (1 - tau) ** train_frequency if tau_per == "env-step" else tau
 
 
 def actor_loss(q_own: torch.Tensor) -> torch.Tensor:
@@ -379,7 +404,8 @@ if __name__ == "__main__":
     critic_optimizer = torch.optim.Adam(critic.parameters(), lr=args.learning_rate, fused=True)
     nets = {"actor": actor, "critic": critic, "actor_target": actor_target, "critic_target": critic_target}
     optimizers = {"actor": actor_optimizer, "critic": critic_optimizer}
-    tau_per_update = 1 - (1 - args.tau) ** args.train_frequency
+    tau_per_update = target_rate(args.tau, args.tau_per, args.train_frequency)
+    failed = env.agents.index(args.malfunction_agent)
 
     @torch.no_grad()
     def greedy(obs: np.ndarray, generator: torch.Generator | None = None) -> np.ndarray:
@@ -487,7 +513,11 @@ if __name__ == "__main__":
         t2 = time.perf_counter()
         next_state = env.state() if use_state else None
         # a truncated episode still bootstraps
-        memory.add(obs, actions, reward, next_obs, terminated, state, next_state)
+        stored = actions
+        if malfunction and args.replay_action == "executed":  # ALGO LOGIC: the failed leg's torque was zero
+            stored = actions.copy()
+            stored[failed] = 0.0
+        memory.add(obs, stored, reward, next_obs, terminated, state, next_state)
         obs, ep_return, global_step = next_obs, ep_return + reward, global_step + 1
 
         # ALGO LOGIC: learn (one shared minibatch of transitions for all agents)
@@ -500,7 +530,7 @@ if __name__ == "__main__":
                 next_q = critic_target(critic_inputs(next_critic_obs, next_actions, n_agents)).squeeze(-1)
                 target = critic_td_target(b["rewards"], b["terminated"], next_q, args.gamma)
             q_taken = critic(critic_inputs(critic_obs, joint(b["actions"]), n_agents)).squeeze(-1)
-            loss = critic_loss(q_taken, target)
+            loss = critic_loss(q_taken, target, args.td_loss, args.huber_delta)
             critic_optimizer.zero_grad()
             loss.backward()
             critic_optimizer.step()
@@ -518,6 +548,10 @@ if __name__ == "__main__":
             if n_updates % 100 == 0:
                 writer.add_scalar("losses/td_loss", loss.item() / n_agents, global_step)
                 writer.add_scalar("losses/actor_loss", policy_loss.item() / n_agents, global_step)
+                mse = critic_loss(q_taken.detach(), target).item() / n_agents
+                writer.add_scalar("losses/td_loss_mse", mse, global_step)
+                writer.add_scalar("losses/q_taken_mean", q_taken.mean().item(), global_step)
+                writer.add_scalar("losses/target_mean", target.mean().item(), global_step)
         if args.tau_every_step:
             soft_update(actor_target, actor, args.tau)
             soft_update(critic_target, critic, args.tau)
@@ -552,6 +586,7 @@ if __name__ == "__main__":
                 "nets": {k: v.state_dict() for k, v in nets.items()},
                 "optimizers": {k: v.state_dict() for k, v in optimizers.items()},
                 "args": vars(args), "memory": memory.state_dict(), "rng": rng_states, "lock_angles": env.lock_angles,
+                "script": os.path.basename(__file__), "malfunction": malfunction,
                 "global_step": global_step, "episode": episode, "n_updates": n_updates, "eval_lines": eval_lines,
                 "window": window, "tests": tests, "wall_time_s": prior_wall + time.time() - start_time,
             })  # fmt: skip

@@ -34,6 +34,14 @@ def test_critic_loss_hand_checked():
     q, target = torch.tensor([[1.0, 2.0], [3.0, 4.0]]), torch.tensor([[0.0, 0.0], [3.0, 6.0]])
     # critic 0: (1 + 4) / 2, critic 1: (0 + 4) / 2
     assert maddpg.critic_loss(q, target).item() == pytest.approx(4.5)
+    # Huber, delta 1: errors 1, 2 | 0, 2 -> 0.5, 1.5 | 0, 1.5; delta 2: 0.5, 2 | 0, 2
+    assert maddpg.critic_loss(q, target, "huber").item() == pytest.approx(1.0 + 0.75)
+    assert maddpg.critic_loss(q, target, "huber", 2.0).item() == pytest.approx(1.25 + 1.0)
+
+
+def test_target_rate_per_env_step_compounds_and_per_update_does_not():
+    assert maddpg.target_rate(0.01, "update", 10) == 0.01
+    assert maddpg.target_rate(0.01, "env-step", 10) == pytest.approx(1 - 0.99**10)
 
 
 def test_own_action_joint_puts_the_policy_action_in_its_own_slot_only():
@@ -181,6 +189,8 @@ def test_resume_equals_uninterrupted(runs):
         (["--malfunction-agent", "agent_9"], "'agent_9' is not in the env"),
         (["--resume"], "--resume needs --run-name"),
         (["--resume", "--run-name", "missing"], "no checkpoint to resume from"),
+        (["--huber-delta", "-1"], "--huber-delta must be > 0"),
+        (["--tau-per", "update", "--tau-every-step"], "--tau-every-step applies to --tau-per env-step only"),
     ],
 )
 def test_bad_input_exits_2_with_one_line(run_main, tmp_path, argv, message):

@@ -391,16 +391,21 @@ def test_compare_lists_differing_options_final_levels_and_peak_td_loss(tmp_path)
                       ant_row("test", 400, "after", -2.0, 3.0), env_id="Ant-4x2", total=400, malfunction=399)  # fmt: skip
         config = json.loads((d / "config.json").read_text()) | {"learning_rate": lr, "tau": 0.01}
         (d / "config.json").write_text(json.dumps(config))
-    with SummaryWriter(runs / "fast") as writer:  # only one run logged a TD loss
-        for step, loss in enumerate([3.0, 7e5, 12.0]):
+    with SummaryWriter(runs / "fast") as writer:  # only one run logged a TD loss; the malfunction: step 40000
+        for step, loss, mse, q, norm in [(0, 3.0, 6.0, -5.0, 1.0), (40000, 7e5, 9e5, -80.0, 30.0),
+                                         (40001, 12.0, 20.0, 60.0, 2.0)]:  # fmt: skip
             writer.add_scalar("losses/td_loss", loss, step)
+            writer.add_scalar("losses/td_loss_mse", mse, step)
+            writer.add_scalar("losses/q_taken_mean", q, step)
+            writer.add_scalar("losses/grad_norm", norm, step)
     cmd = [sys.executable, str(ROOT / "tools" / "compare.py"), "--runs-dir", str(runs), "--final-k", "2"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     rows = {r["run"]: r for r in read_csv(runs / "compare.csv")}
     # learning_rate differs, so it is a column; tau, the seed and the method are shared, so they are not
     assert set(rows["fast"]) == {"run", "learning_rate", "before_team_return", "before_origin_distance",
-                                 "final2_team_return", "final2_origin_distance", "peak_td_loss"}  # fmt: skip
+                                 "final2_team_return", "final2_origin_distance", "peak_td_loss",
+                                 "peak_td_mse_before", "peak_td_mse_after", "peak_abs_q_taken", "peak_grad_norm"}  # fmt: skip
     assert float(rows["fast"]["learning_rate"]) == 1e-3 and float(rows["slow"]["learning_rate"]) == 1e-4
     assert (
         float(rows["slow"]["final2_team_return"]) == -25.0
@@ -409,6 +414,9 @@ def test_compare_lists_differing_options_final_levels_and_peak_td_loss(tmp_path)
     assert float(rows["slow"]["final2_origin_distance"]) == 3.5
     assert float(rows["fast"]["before_team_return"]) == -1.0
     assert float(rows["fast"]["peak_td_loss"]) == 7e5 and rows["slow"]["peak_td_loss"] == "nan"
+    fast = {k: float(v) for k, v in rows["fast"].items() if k.startswith("peak")}
+    assert (fast["peak_td_mse_before"], fast["peak_td_mse_after"]) == (9e5, 20.0)  # split at the test's step
+    assert (fast["peak_abs_q_taken"], fast["peak_grad_norm"]) == (80.0, 30.0)
     assert "| fast | 0.001 |" in (runs / "compare.md").read_text()
 
 

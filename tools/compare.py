@@ -5,7 +5,8 @@ they reached (an ablation table; tools/report.py instead pools seeds of one meth
 
 Per run: the options whose values differ across the compared runs; the greedy test before the
 malfunction (team return, origin distance for the Ant); the mean of the last --final-k eval rows; and,
-where the run folder holds its TensorBoard events, the largest logged losses/td_loss (a diverging
+where the run folder holds its TensorBoard events, the peaks of the learning diagnostics: the loss, the
+squared-error TD loss before and after the malfunction, |mean Q_tot| and the gradient norm (a diverging
 Q-function shows here first). Writes compare.md and compare.csv into --out-dir (default: --runs-dir).
 """
 
@@ -39,10 +40,22 @@ class Args:
     """the final level is the mean of the last FINAL_K eval rows"""
 
 
-def peak_td_loss(run_dir: Path) -> float:
-    """The largest losses/td_loss in the run's TensorBoard events, NaN if none were logged."""
+DIAGNOSTICS = (
+    "peak_td_loss",
+    "peak_td_mse_before",
+    "peak_td_mse_after",
+    "peak_abs_q_taken",
+    "peak_grad_norm",
+)
+
+
+def diagnostics(run_dir: Path, split_step: int | None) -> dict[str, float]:
+    """Peaks of the run's TensorBoard diagnostics, NaN where not logged: the loss; the squared-error TD
+    loss (losses/td_loss_mse, else losses/td_loss of a squared-loss run) up to the malfunction's global
+    step and after it; the largest |mean Q_tot of the taken actions|; the largest gradient norm."""
+    peaks = dict.fromkeys(DIAGNOSTICS, math.nan)
     if not any(run_dir.glob("events.out.tfevents.*")):
-        return math.nan
+        return peaks
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     # A resumed run's events restart at its checkpoint; the accumulator drops the superseded ones (and
@@ -50,9 +63,21 @@ def peak_td_loss(run_dir: Path) -> float:
     logging.getLogger("tensorboard").setLevel(logging.ERROR)
     events = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
     events.Reload()
-    if "losses/td_loss" not in events.Tags()["scalars"]:
-        return math.nan
-    return max(e.value for e in events.Scalars("losses/td_loss"))
+    tags = events.Tags()["scalars"]
+    series = {t: [(e.step, e.value) for e in events.Scalars(t)] for t in tags if t.startswith("losses/")}
+
+    def peak(tag, keep=lambda step: True, f=lambda v: v):
+        values = [f(v) for step, v in series.get(tag, []) if keep(step)]
+        return max(values) if values else math.nan
+
+    mse = "losses/td_loss_mse" if "losses/td_loss_mse" in series else "losses/td_loss"
+    split = math.inf if split_step is None else split_step
+    peaks["peak_td_loss"] = peak("losses/td_loss")
+    peaks["peak_td_mse_before"] = peak(mse, lambda step: step <= split)
+    peaks["peak_td_mse_after"] = peak(mse, lambda step: step > split)
+    peaks["peak_abs_q_taken"] = peak("losses/q_taken_mean", f=abs)
+    peaks["peak_grad_norm"] = peak("losses/grad_norm")
+    return peaks
 
 
 def fmt(x) -> str:
@@ -72,14 +97,15 @@ def main(args: Args) -> None:
     keys = sorted({k for r in runs for k in r.config} - IGNORED)
     differing = [k for k in keys if len({repr(r.config.get(k)) for r in runs}) > 1]
     header = ["run", *differing, "before_team_return", "before_origin_distance"]
-    header += [f"final{args.final_k}_team_return", f"final{args.final_k}_origin_distance", "peak_td_loss"]
+    header += [f"final{args.final_k}_team_return", f"final{args.final_k}_origin_distance", *DIAGNOSTICS]
     rows = []
     for r in runs:
         before, last = r.summary["before"], r.evals[-args.final_k :]
         final = [float(np.mean([e.get(k, math.nan) for e in last])) if last else math.nan
                  for k in ("team_return", "origin_distance")]  # fmt: skip
         rows.append([r.name, *(r.config.get(k) for k in differing), before.get("team_return"),
-                     before.get("origin_distance"), *final, peak_td_loss(Path(args.runs_dir) / r.name)])  # fmt: skip
+                     before.get("origin_distance"), *final,
+                     *diagnostics(Path(args.runs_dir) / r.name, before.get("global_step")).values()])  # fmt: skip
     out = Path(args.out_dir or args.runs_dir)
     out.mkdir(parents=True, exist_ok=True)
     md = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
