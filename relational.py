@@ -141,30 +141,47 @@ def _json_side(side, agents: tuple[str, ...], order: tuple[str, ...], path: str)
     if isinstance(side, str):
         return _parse_side(side, agents)
     if isinstance(side, dict) and "weights" in side:
-        try:
-            w = np.array(side["weights"], dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ValueError(f"{path}: 'weights' is not a numeric matrix") from None
+        rows = side["weights"]
+        if not (
+            isinstance(rows, list) and all(isinstance(r, list) and all(map(_is_number, r)) for r in rows)
+        ):
+            raise ValueError(f"{path}: 'weights' is not a numeric matrix (numbers, not strings or booleans)")
+        w = (
+            np.array(rows, dtype=np.float64)
+            if rows and len({len(r) for r in rows}) == 1
+            else np.zeros((0, 0))
+        )
         if w.shape != (len(order), len(order)):
             raise ValueError(f"{path}: weights have shape {w.shape}, expected ({len(order)}, {len(order)})")
         idx = [order.index(a) for a in agents]
         return w[np.ix_(idx, idx)]
     if isinstance(side, dict) and "edges" in side and isinstance(side["edges"], dict):
+        for edge, weight in side["edges"].items():
+            if not _is_number(weight):
+                raise ValueError(f"{path}: edge {edge!r} has weight {weight!r}, not a number")
         return _parse_side(",".join(f"{k}:{v}" for k, v in side["edges"].items()), agents)
     raise ValueError(
         f"{path}: each of 'before'/'after' must be {{'weights': ...}}, {{'edges': ...}} or a string"
     )
 
 
+def _is_number(x) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool)  # JSON true is not a weight
+
+
 def _load_json(path: str, agents: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
     try:
         with open(path) as f:
             spec = json.load(f)
-    except (OSError, json.JSONDecodeError) as e:
-        raise ValueError(f"cannot read relational graph file {path!r}: {e}") from None
+    except (OSError, ValueError, RecursionError) as e:  # RecursionError: absurdly deep nesting
+        reason = "nested too deeply" if isinstance(e, RecursionError) else str(e).splitlines()[0]
+        raise ValueError(f"cannot read relational graph file {path!r}: {reason}") from None
     if not isinstance(spec, dict) or "before" not in spec:
         raise ValueError(f"{path}: expected a JSON object with a 'before' graph")
-    order = tuple(spec.get("agents", agents))
+    order = spec.get("agents", agents)
+    if not (isinstance(order, list | tuple) and all(isinstance(a, str) for a in order)):
+        raise ValueError(f"{path}: 'agents' must be a list of agent names")
+    order = tuple(order)
     if sorted(order) != sorted(agents):
         raise ValueError(f"{path}: agents {list(order)} do not match the environment's {list(agents)}")
     before = _json_side(spec["before"], agents, order, path)
@@ -211,4 +228,8 @@ def graph_pair(
             f"unknown relational graph {spec!r}: use a preset ({', '.join(PRESETS)}), "
             "a custom graph like 'self|self,blue>green:1', or a .json file"
         )
-    return RelationalGraph(agents, before), RelationalGraph(agents, after)
+    pair = RelationalGraph(agents, before), RelationalGraph(agents, after)
+    for side, graph in zip(("before", "after"), pair, strict=True):
+        if not graph.coefficients.any():  # every agent's reward (or Q) would count zero times
+            raise ValueError(f"relational graph {spec!r}: the {side} graph has no edges (all weights are 0)")
+    return pair

@@ -140,6 +140,15 @@ def test_bad_graphs_and_files(tmp_path):
         (json.dumps({"before": {"weights": (np.eye(4) * 2).tolist()}}), "not in"),
         (json.dumps({"before": {"edges": {"blue>pink": 1}}}), "unknown agent 'pink'"),
         (json.dumps({"before": [1, 2]}), "must be"),
+        (json.dumps({"before": {"weights": [["0.5"] * 4] * 4}}), "not a numeric matrix"),
+        (json.dumps({"before": {"weights": [[True] * 4] * 4}}), "not a numeric matrix"),
+        (json.dumps({"before": {"weights": [[1, 0], [1]]}}), r"shape \(0, 0\)"),
+        (json.dumps({"before": {"edges": {"blue>green": "0.5"}}}), "has weight '0.5', not a number"),
+        (json.dumps({"before": {"edges": {"blue>green": True}}}), "has weight True, not a number"),
+        (json.dumps({"before": {"weights": np.zeros((4, 4)).tolist()}}), "before graph has no edges"),
+        (json.dumps({"before": "self", "after": "blue>green:0"}), "after graph has no edges"),
+        (json.dumps({"agents": "blue", "before": "self"}), "'agents' must be a list"),
+        ("[" * 100000 + "]" * 100000, "nested too deeply"),
     ]
     for text, message in cases:
         path.write_text(text)
