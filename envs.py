@@ -34,6 +34,7 @@ import io
 import math
 import numbers
 import os
+import types
 import warnings
 
 # MuJoCo picks its GL backend at import time; offscreen EGL works headless (set before anything imports it).
@@ -115,15 +116,18 @@ def parse_layout(layout: str) -> tuple[int, int, dict[str, tuple[int, int]], lis
 class GridWorld(ParallelEnv):
     """The paper's cooperative resource-collection grid-world with pushing and malfunctions."""
 
-    metadata = {"name": "gridworld_v0", "render_modes": ["ansi", "rgb_array"], "render_fps": 4}
+    metadata = {"name": "gridworld_v0", "render_modes": ["human", "ansi", "rgb_array"], "render_fps": 4}
 
-    def __init__(self, layout=DEFAULT_LAYOUT, max_steps=25, push_reward=1.0, render_mode=None):
+    def __init__(
+        self, layout=DEFAULT_LAYOUT, max_steps=25, push_reward=1.0, render_mode=None, max_cycles=None
+    ):
+        max_steps = max_steps if max_cycles is None else max_cycles  # PettingZoo's name for the step limit
         if isinstance(max_steps, bool) or not isinstance(max_steps, int | np.integer) or max_steps < 1:
             raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
         if not isinstance(push_reward, int | float | np.number) or not math.isfinite(push_reward):
             raise ValueError(f"push_reward must be a finite number, got {push_reward!r}")
         if render_mode not in (None, *self.metadata["render_modes"]):
-            raise ValueError(f"render_mode must be None, 'ansi' or 'rgb_array', got {render_mode!r}")
+            raise ValueError(f"render_mode must be None, 'human', 'ansi' or 'rgb_array', got {render_mode!r}")
         self.layout, self.max_steps, self.push_reward = layout, int(max_steps), float(push_reward)
         self.render_mode = render_mode
         self.n_rows, self.n_cols, starts, self.resource_cells = parse_layout(layout)
@@ -325,6 +329,9 @@ class GridWorld(ParallelEnv):
 
     # ----- rendering -----
     def render(self):
+        if self.render_mode == "human":  # the text grid, printed
+            print(self._render_ansi(), flush=True)
+            return None
         if self.render_mode == "ansi":
             return self._render_ansi()
         if self.render_mode == "rgb_array":
@@ -374,6 +381,27 @@ class GridWorld(ParallelEnv):
 def make_gridworld(**kwargs) -> GridWorld:
     """Build the grid-world (keyword arguments as for GridWorld)."""
     return GridWorld(**kwargs)
+
+
+def _aec(parallel_fn):
+    def env(**kwargs):
+        from pettingzoo.utils.conversions import parallel_to_aec
+
+        return parallel_to_aec(parallel_fn(**kwargs))
+
+    env.__doc__ = f"The AEC (turn-by-turn) view of {parallel_fn.__name__}(**kwargs), via parallel_to_aec."
+    return env
+
+
+def gridworld_parallel_env(**kwargs) -> GridWorld:
+    """PettingZoo-style factory: the grid-world ParallelEnv (kwargs as for GridWorld, max_cycles too).
+    Malfunction: env.set_malfunction("green") after reset(); env.set_malfunction(None) clears it."""
+    return GridWorld(**kwargs)
+
+
+gridworld_env = _aec(gridworld_parallel_env)
+# The PettingZoo module convention, matching metadata["name"]: gridworld_v0.parallel_env(), .env()
+gridworld_v0 = types.SimpleNamespace(parallel_env=gridworld_parallel_env, env=gridworld_env)
 
 
 def save_animation(frames: list[np.ndarray], path: str, fps: int = 4) -> None:
@@ -814,7 +842,7 @@ class MaMuJoCoTeam:
 class TeamParallelEnv(pettingzoo.ParallelEnv):
     """The PettingZoo dict interface over a MaMuJoCoTeam (observations padded to obs_dim, float32)."""
 
-    metadata = {"name": "mamujoco_team", "render_modes": ["rgb_array"], "is_parallelizable": True}
+    metadata = {"name": "ant_team_v0", "render_modes": ["rgb_array"], "is_parallelizable": True}
 
     def __init__(self, team: MaMuJoCoTeam):
         self.team = team
@@ -825,6 +853,7 @@ class TeamParallelEnv(pettingzoo.ParallelEnv):
             a: gymnasium.spaces.Box(-np.inf, np.inf, (team.obs_dim,), np.float32)
             for a in self.possible_agents
         }
+        self.state_space = gymnasium.spaces.Box(-np.inf, np.inf, team.state().shape, np.float32)
         self.action_spaces = {
             a: gymnasium.spaces.Box(
                 team.mamujoco.action_space(a).low[0],
@@ -841,9 +870,22 @@ class TeamParallelEnv(pettingzoo.ParallelEnv):
     def action_space(self, agent):
         return self.action_spaces[agent]
 
+    def set_malfunction(self, agent: str | None, mode: str = "zero", lock_angles=None) -> None:
+        """Fail `agent`'s leg ("zero" or "lock"), or clear the failure with None (MaMuJoCoTeam's)."""
+        self.team.set_malfunction(agent, mode, lock_angles)
+
     def reset(self, seed=None, options=None):
         obs, info = self.team.reset(seed=seed)
         self.agents = list(self.possible_agents)
+        # The keys of step()'s infos with neutral values, so wrappers that read the info layout off
+        # reset() (TorchRL's PettingZooWrapper) see every key.
+        info = {
+            "reward_forward": 0.0,
+            "reward_ctrl": 0.0,
+            "reward_healthy": 0.0,
+            "reward_contact": 0.0,
+        } | info
+        info["upside_down"] = False
         return {a: obs[i] for i, a in enumerate(self.agents)}, {a: dict(info) for a in self.agents}
 
     def step(self, actions):
@@ -876,3 +918,15 @@ class TeamParallelEnv(pettingzoo.ParallelEnv):
 
     def close(self):
         self.team.close()
+
+
+def ant_parallel_env(max_cycles: int | None = None, **kwargs) -> TeamParallelEnv:
+    """PettingZoo-style factory: make_ant(**kwargs).parallel_env (max_cycles: the step limit). Malfunction:
+    env.set_malfunction("agent_1", "zero") after reset(); env.set_malfunction(None) clears it."""
+    if max_cycles is not None:
+        kwargs["max_episode_steps"] = max_cycles
+    return make_ant(**kwargs).parallel_env
+
+
+ant_env = _aec(ant_parallel_env)
+ant_team_v0 = types.SimpleNamespace(parallel_env=ant_parallel_env, env=ant_env)  # = metadata["name"]
