@@ -424,3 +424,30 @@ def test_compare_without_runs_is_a_one_line_error(tmp_path):
     cmd = [sys.executable, str(ROOT / "tools" / "compare.py"), "--runs-dir", str(tmp_path / "none")]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and proc.stderr.strip().splitlines()[-1].startswith("error: no run logs")
+
+
+def test_report_refuses_to_overwrite_the_default_results_unless_told(tmp_path):
+    runs = tmp_path / "runs"
+    grid_run(runs, "gridworld__vdn__1", "VDN", 1, [6.0] * 4, [6.0] * 4)
+    (tmp_path / "results").mkdir()
+    (tmp_path / "results" / "table1.md").write_text("committed")
+    cmd = [sys.executable, str(ROOT / "tools" / "report.py"), "--no-figures"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert (
+        proc.returncode == 2 and "results/ already holds tables (table1.md)" in proc.stderr.splitlines()[-1]
+    )
+    assert (tmp_path / "results" / "table1.md").read_text() == "committed"
+    proc = subprocess.run([*cmd, "--force"], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert proc.returncode == 0 and (tmp_path / "results" / "table1.md").read_text() != "committed"
+
+
+def test_report_skips_a_run_whose_log_has_duplicated_or_backward_rows(tmp_path):
+    runs = tmp_path / "runs"
+    grid_run(runs, "gridworld__vdn__1", "VDN", 1, [6.0] * 4, [6.0] * 4)
+    twice = json.dumps(grid_row("eval", 10, "before", [6.0] * 4)) + "\n"  # a second writer's rows
+    grid_run(runs, "gridworld__vdn__2", "VDN", 2, [6.0] * 4, [6.0] * 4, tail=twice)
+    proc = run_report(runs, tmp_path / "out", "--no-figures")
+    assert proc.returncode == 0, proc.stderr
+    assert "gridworld__vdn__2: eval.jsonl has episode 10 after episode 200" in proc.stderr
+    rows = read_csv(tmp_path / "out" / "runs.csv")
+    assert [r["run_name"] for r in rows] == ["gridworld__vdn__1"]

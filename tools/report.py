@@ -47,8 +47,11 @@ import tyro
 class Args:
     runs_dir: str = "runs"
     """folder holding one sub-folder per run (config.json, eval.jsonl, summary.json)"""
-    out_dir: str = "results"
-    """folder the tables (Markdown and CSV) and figures (PNG) are written to"""
+    out_dir: str | None = None
+    """folder the tables (Markdown and CSV) and figures (PNG) are written to (default: results/, which
+    holds the committed tables: refused there unless given explicitly or with --force)"""
+    force: bool = False
+    """if toggled, overwrite the tables in the default --out-dir results/"""
     include: list[str] = field(default_factory=lambda: ["*"])
     """use only runs whose folder name matches one of these glob patterns, e.g. "gridworld__*" """
     final_k: int = 10
@@ -245,6 +248,21 @@ def read_jsonl(path: Path, warn) -> list[dict]:
     return rows
 
 
+def out_of_order(rows: list[dict]) -> str:
+    """'' for a log whose episodes only move forward (an eval and a test may share one); else what is
+    wrong, e.g. 'episode 200 after episode 400' or 'two eval rows at episode 200'."""
+    last, seen = -1, set()
+    for r in rows:
+        episode, kind = r.get("episode", -1), r.get("kind")
+        if episode < last:
+            return f"episode {episode} after episode {last}"
+        if (kind, episode) in seen:
+            return f"two {kind} rows at episode {episode}"
+        last = episode
+        seen.add((kind, episode))
+    return ""
+
+
 def load_runs(runs_dir: Path, include: list[str], warn) -> tuple[list[Run], list[str]]:
     """(complete runs, names of incomplete ones). Raises ValueError if there are no run logs at all."""
     if not runs_dir.is_dir():
@@ -266,6 +284,10 @@ def load_runs(runs_dir: Path, include: list[str], warn) -> tuple[list[Run], list
             incomplete.append(d.name)
             continue
         rows = read_jsonl(d / "eval.jsonl", warn) if (d / "eval.jsonl").is_file() else []
+        if disorder := out_of_order(rows):
+            warn(f"{d}: eval.jsonl has {disorder} (two writers to one run folder?); run skipped")
+            incomplete.append(d.name)
+            continue
         if summary is None or not all(isinstance(summary.get(p), dict) for p in ("before", "after")):
             last = rows[-1]["episode"] if rows else 0
             warn(
@@ -602,7 +624,11 @@ def report(args: Args) -> list[Path]:
             f"no complete runs (summary.json) under {args.runs_dir}/; {len(incomplete)} incomplete skipped"
         )
     groups = group_runs(runs)
-    out = Path(args.out_dir)
+    out = Path(args.out_dir or "results")
+    held = [f for f in ("table1.md", "table2.md", "recovery.md", "runs.csv") if (out / f).exists()]
+    if args.out_dir is None and held and not args.force:
+        raise ValueError(f"{out}/ already holds tables ({', '.join(held)}); pass --out-dir {out} to overwrite "
+                         "them, another --out-dir, or --force")  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
     written = []
     tables = {}  # a table only for the environments that have runs, so no empty table is written
