@@ -201,8 +201,9 @@ def test_slurm_backend_writes_an_array_that_runs(fake):
     [commands] = (fake / "slurm").glob("commands-*.txt")
     lines = commands.read_text().splitlines()
     assert len(lines) == 3 and "fake__3" not in "".join(lines)  # the complete run is left out
+    # --resume is decided when the task starts (a requeued task resumes), not when the array is written
     assert lines[1].startswith("mkdir -p runs/fake__2 && ") and lines[1].endswith(
-        " --resume >> runs/fake__2/stdout.log 2>&1"
+        " $([ -f runs/fake__2/checkpoint.pt ] && echo --resume) >> runs/fake__2/stdout.log 2>&1"
     )
     [script] = (fake / "slurm").glob("array-*.sbatch")
     sbatch = script.read_text()
@@ -212,6 +213,8 @@ def test_slurm_backend_writes_an_array_that_runs(fake):
         "#SBATCH --partition=cpu",
         "#SBATCH --cpus-per-task=1",
         "#SBATCH --time=24:00:00",
+        "#SBATCH --signal=TERM@300",
+        "#SBATCH --requeue",
     ):
         assert directive in sbatch
     assert (fake / "slurm" / "logs").is_dir() and not (fake / "runs" / "fake__1").exists()  # nothing ran
@@ -224,6 +227,30 @@ def test_slurm_backend_writes_an_array_that_runs(fake):
     assert (
         len(list((fake / "slurm").glob("commands-*.txt"))) == 2 and commands.read_text().splitlines() == lines
     )
+
+
+def test_slurm_lines_quote_shell_text_in_grid_values(fake):
+    """A grid value full of shell syntax reaches the script as one argument; nothing else runs."""
+    evil = "self|red>green:1; touch pwned $(touch pwned2) 'q' > out"
+    args = args_for(fake, backend="slurm", grid=[f"relational-graph={evil}"])
+    assert runner.main(args, []) == 0
+    [script] = (fake / "slurm").glob("array-*.sbatch")
+    env = {**os.environ, "SLURM_ARRAY_TASK_ID": "1"}
+    subprocess.run(["bash", str(script)], env=env, check=True, cwd="/", timeout=60)
+    [run] = (fake / "runs").iterdir()
+    argv = argv_of(fake, run.name)
+    assert argv[argv.index("--relational-graph") + 1] == evil
+    assert sorted(p.name for p in fake.iterdir()) == sorted(["fake.py", "idqn.py", "iqf_mqf_ca.py", "maddpg.py",
+                                                             "vdn_ca.py", "runs", "slurm"])  # fmt: skip
+    # requeued after preemption: the same line now resumes from the run's checkpoint
+    (run / "checkpoint.pt").write_text("x")
+    subprocess.run(["bash", str(script)], env=env, check=True, cwd="/", timeout=60)
+    assert argv_of(fake, run.name)[-1] == "--resume"
+
+
+def test_a_bare_script_name_resolves_in_the_repository(tmp_path):
+    jobs = runner.plan(runner.Args(script="vdn_ca.py", workdir=str(tmp_path)), [])
+    assert jobs[0].cmd[1] == str(ROOT / "vdn_ca.py")
 
 
 def test_ray_backend_on_a_local_ray(fake):

@@ -8,7 +8,8 @@
     python tools/runner.py --protocol gridworld --backend slurm # write slurm/array-<time>.sbatch + commands
     python tools/runner.py --protocol gridworld --backend ray --ray-address auto   # an existing Ray cluster
 
-Everything after "--" is passed to every command. In the ant protocol CA-MQF branches from MQF's
+Everything after "--" is passed unchanged to every training command (the scripts' own options, e.g.
+"-- --total-episodes 2000"); the runner's options come before it. In the ant protocol CA-MQF branches from MQF's
 runs/ant__mqf__<seed>/malfunction.pt (the two are identical until the graph switches) and starts once
 that file exists. Each run gets a deterministic --run-name
 (<prefix>__<label>__<seed>, e.g. gridworld__ca-vdn__3) and its stdout+stderr go to
@@ -156,8 +157,10 @@ def plan(args: Args, extra: list[str]) -> list[Job]:
         ]
         seeds = args.seeds or PROTOCOLS[args.protocol]["seeds"]
         prefix = args.name_prefix or args.protocol
-    else:
-        methods = [(Path(args.script).stem, args.script, [])]
+    else:  # a bare script name is one of this repository's, wherever the runner is started from
+        in_repo = not Path(args.script).is_file() and (ROOT / args.script).is_file()
+        script = str(ROOT / args.script) if in_repo else args.script
+        methods = [(Path(args.script).stem, script, [])]
         seeds = args.seeds or [1]
         prefix = args.name_prefix or ""
     if len(set(seeds)) != len(seeds):
@@ -320,15 +323,16 @@ def write_slurm(todo: list[Job], args: Args) -> Path:
     while (out / f"commands-{stamp}.txt").exists():
         stamp += "x"
     commands = out / f"commands-{stamp}.txt"
-    # A branch's task waits for its malfunction.pt (written by another task of the array).
-    wait = {
-        j.name: f"until [ -f {shlex.quote(j.wait_for)} ]; do sleep 60; done && " if j.wait_for else ""
-        for j in todo
-    }
-    lines = [
-        f"{wait[j.name]}mkdir -p runs/{j.name} && {shlex.join(j.cmd)} >> runs/{j.name}/stdout.log 2>&1"
-        for j in todo
-    ]
+    lines = []
+    for j in todo:
+        # Every value is quoted; whether to --resume is decided when the task starts, so a requeued
+        # (preempted) task continues from its checkpoint. A branch waits for its malfunction.pt.
+        run_dir = shlex.quote(f"runs/{j.name}")
+        cmd = shlex.join([c for c in j.cmd if c != "--resume"])
+        line = f"mkdir -p {run_dir} && {cmd} $([ -f {run_dir}/checkpoint.pt ] && echo --resume)"
+        line += f" >> {run_dir}/stdout.log 2>&1"
+        wait = f"until [ -f {shlex.quote(j.wait_for)} ]; do sleep 60; done && " if j.wait_for else ""
+        lines.append(wait + line)
     commands.write_text("\n".join(lines) + "\n")
     limit = f"%{args.slurm_max_parallel}" if args.slurm_max_parallel > 0 else ""
     directives = [
@@ -338,7 +342,13 @@ def write_slurm(todo: list[Job], args: Args) -> Path:
         f"--mem={args.slurm_mem}",
         f"--time={args.slurm_time}",
         f"--output={out}/logs/%A_%a.out",
+        # SIGTERM 5 min before the time limit (the scripts stop cleanly), then requeue: the task reruns
+        # its line, which resumes from the run's checkpoint.
+        "--signal=TERM@300",
+        "--requeue",
+        "--open-mode=append",
     ] + ([f"--partition={args.slurm_partition}"] if args.slurm_partition else [])
+    directives = [shlex.quote(d) for d in directives]
     script = "\n".join(
         ["#!/bin/bash"]
         + [f"#SBATCH {d}" for d in directives]
