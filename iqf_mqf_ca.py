@@ -143,6 +143,9 @@ class Args:
     the authors' code stores)"""
     exploration_noise: float = 0.05
     """standard deviation of the Gaussian noise added to the greedy action"""
+    bf16: bool = False
+    """if toggled, run the learning update's network passes in bfloat16 autocast (faster on CPUs with bf16
+    units, see bench/; other numbers than fp32, so not the default)"""
 
 
 METHODS = {"iqf": "IQF", "mqf": "MQF", "ca-mqf": "CA-MQF"}
@@ -641,12 +644,15 @@ if __name__ == "__main__":
         # ALGO LOGIC: learn (one shared minibatch of transitions for all agents)
         if global_step > args.learning_starts and global_step % args.train_frequency == 0:
             b = memory.batch(rng.integers(0, memory.size, args.batch_size), device)
-            with torch.no_grad():  # one fresh action sample per update, shared by the whole batch
+            # One fresh action sample per update, shared by the whole batch; bf16 only inside the networks.
+            with torch.no_grad(), torch.autocast(device.type, torch.bfloat16, enabled=args.bf16):
                 samples = torch.empty(args.n_action_samples, act_dim, device=device).uniform_(-1, 1)
                 online_next = qf(b["next_obs"]) if args.target_value == "double" else None
                 next_v = next_value(target(b["next_obs"]), online_next, samples, basis, args.target_value,
-                                    args.top_fraction)  # fmt: skip
-            q_taken = (qf(b["obs"]) * basis(b["actions"])).sum(-1)
+                                    args.top_fraction).float()  # fmt: skip
+            with torch.autocast(device.type, torch.bfloat16, enabled=args.bf16):
+                coeffs = qf(b["obs"])
+            q_taken = (coeffs.float() * basis(b["actions"])).sum(-1)
             q, y = td_terms(q_taken, next_v, b["rewards"], b["terminated"], args.gamma, mixing)
             loss = td_loss(q, y, args.td_loss, args.huber_delta)
             optimizer.zero_grad()

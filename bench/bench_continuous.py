@@ -10,6 +10,11 @@ The machine may be shared and noisy, so compare entries measured side by side in
     python bench/bench_continuous.py                       # CA-MQF with the defaults, 1 torch thread
     python bench/bench_continuous.py --which ca-mqf iqf --threads 1 2 --episodes 60
     python bench/bench_continuous.py --random-baseline 200 # random policy's return and origin distance
+    python bench/bench_continuous.py --which mqf --threads 1 2 --precision fp32 bf16   # speed options
+
+For the Q-Functionals it also prints the matmul ceiling: the env steps/s that learning alone would allow
+if every update ran at the batched-matmul rate measured here (one update of four 3x256 Q-Functionals on a
+batch of 512 is about 2.4 GFLOP, one update every 10 env steps), and each run's SPS as a share of it.
 """
 
 import argparse
@@ -62,6 +67,42 @@ def bench_script(name: str, episodes: int, learning_starts: int, threads: int, e
     }
 
 
+def qf_update_flop(
+    obs_dim: int = 42,
+    hidden: int = 256,
+    n_features: int = 6,
+    batch: int = 512,
+    n_agents: int = 4,
+    n_samples: int = 1000,
+) -> float:
+    """FLOP of one QF learning update: online forward + backward (2x forward) on obs, target forward on
+    next_obs, and the max over the sampled actions' values."""
+    sizes = [obs_dim, hidden, hidden, hidden, n_features]
+    forward = 2 * n_agents * batch * sum(a * b for a, b in zip(sizes[:-1], sizes[1:], strict=True))
+    return 4 * forward + 2 * n_agents * batch * n_samples * n_features  # fmt: skip
+
+
+def matmul_rate(threads: int, bf16: bool, repeats: int = 200) -> float:
+    """FLOP/s of the QF hidden layer's batched product (4 x 512x256 @ 256x256) at this precision."""
+    import time
+
+    import torch
+
+    torch.set_num_threads(threads)
+    dtype = torch.bfloat16 if bf16 else torch.float32
+    x, w, b = (
+        torch.randn(4, 512, 256, dtype=dtype),
+        torch.randn(4, 256, 256, dtype=dtype),
+        torch.randn(4, 1, 256, dtype=dtype),
+    )
+    for _ in range(20):
+        torch.baddbmm(b, x, w)
+    tick = time.perf_counter()
+    for _ in range(repeats):
+        torch.baddbmm(b, x, w)
+    return repeats * 2 * 4 * 512 * 256 * 256 / (time.perf_counter() - tick)
+
+
 def random_baseline(episodes: int) -> dict:
     """Uniformly random actions on the Ant, evaluated like the scripts' greedy evaluation."""
     import numpy as np
@@ -87,6 +128,8 @@ if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--which", nargs="+", default=["ca-mqf"], choices=sorted(SCRIPTS))
     p.add_argument("--threads", nargs="+", type=int, default=[1], help="torch threads to compare")
+    p.add_argument("--precision", nargs="+", default=["fp32"], choices=["fp32", "bf16"],
+                   help="bf16: the QF scripts' --bf16 (autocast in the learning update)")  # fmt: skip
     p.add_argument("--episodes", type=int, default=40, help="100-step episodes per measurement")
     p.add_argument("--learning-starts", type=int, default=600, help="warm-up steps (not timed)")
     p.add_argument("--extra", default="", help="more options for the scripts, e.g. '--n-action-samples 100'")
@@ -95,13 +138,26 @@ if __name__ == "__main__":
     if args.random_baseline:
         print(json.dumps(random_baseline(args.random_baseline)))
         sys.exit(0)
-    print(
-        f"{'script':8s} {'threads':>7s} {'SPS':>6s} {'env ms':>7s} {'act ms':>7s} {'learn ms':>8s} {'ms/update':>9s}"
-    )
+    ceiling = {}
+    for threads in args.threads:
+        for precision in args.precision:
+            rate = matmul_rate(threads, precision == "bf16")
+            ceiling[threads, precision] = 10 * rate / qf_update_flop()  # 10 env steps per update
+            print(f"matmul {precision} {threads} thread(s): {rate / 1e9:.0f} GFLOP/s -> QF ceiling "
+                  f"{ceiling[threads, precision]:.0f} env steps/s", flush=True)  # fmt: skip
+    print(f"{'script':8s} {'threads':>7s} {'prec':>5s} {'SPS':>6s} {'of ceiling':>10s} {'env ms':>7s} "
+          f"{'act ms':>7s} {'learn ms':>8s} {'ms/update':>9s}")  # fmt: skip
+    fp32_ceiling = ceiling.get((1, "fp32"), ceiling[next(iter(ceiling))])
     for name in args.which:
         for threads in args.threads:
-            r = bench_script(name, args.episodes, args.learning_starts, threads, args.extra.split())
-            print(f"{name:8s} {threads:7d} {r['sps']:6.0f} {r['env_ms']:7.3f} {r['act_ms']:7.3f} "
-                  f"{r['learn_ms']:8.3f} {r['update_ms']:9.2f}", flush=True)  # fmt: skip
+            for precision in args.precision:
+                if precision == "bf16" and name == "maddpg":
+                    continue
+                extra = args.extra.split() + ["--bf16"] * (precision == "bf16")
+                r = bench_script(name, args.episodes, args.learning_starts, threads, extra)
+                share = f"{r['sps'] / fp32_ceiling:.0%}" if name != "maddpg" else "—"
+                print(f"{name:8s} {threads:7d} {precision:>5s} {r['sps']:6.0f} {share:>10s} {r['env_ms']:7.3f} "
+                      f"{r['act_ms']:7.3f} {r['learn_ms']:8.3f} {r['update_ms']:9.2f}", flush=True)  # fmt: skip
+    print("'of ceiling': SPS / the fp32 1-thread matmul ceiling above")
     print("ms per env step after the warm-up: env = env.step, act = choosing actions (greedy of N samples +")
     print("noise), learn = the update every 10 steps (sampling, TD loss, Adam, soft target) spread over them")

@@ -322,7 +322,11 @@ def test_ca_mqf_smoke_run_writes_the_logging_contract(ca_run):
 
 @pytest.mark.parametrize(
     "algo,method,options",
-    [("iqf", "IQF", ["--basis", "fourier"]), ("mqf", "MQF", ["--basis", "legendre", "--tau-every-step"])],
+    [
+        ("iqf", "IQF", ["--basis", "fourier", "--target-value", "top-mean", "--td-loss", "huber"]),
+        ("mqf", "MQF", ["--basis", "legendre", "--tau-every-step"]),
+        ("mqf", "MQF", ["--bf16", "--tau-per", "update", "--target-value", "double", "--max-grad-norm", "1"]),
+    ],
 )
 def test_iqf_and_mqf_smoke_runs_with_other_bases_and_a_locked_leg(tmp_path, algo, method, options):
     run(tmp_path, "--algo", algo, "--run-name", "r", "--malfunction-mode", "lock", *options, *TINY)
