@@ -119,16 +119,16 @@ class Args:
     learning_starts: int = 10_000
     """env steps of uniformly random actions before learning starts [inferred]"""
     tau: float = 0.01
-    """soft target update rate per env step (the paper's 0.01; on short runs MQF's Q diverged with it at lr
-    1e-3 and 3e-4 alike; 0.001 kept it bounded, and CA-MQF then walked: results/ablations, results/ant_long)"""
-    tau_per: Literal["env-step", "update"] = "env-step"
-    """where --tau applies: env-step (the paper's text, "at each time-step") or update (the authors' code:
-    once per learning update, i.e. 1/train_frequency as fast)"""
+    """soft target update rate, applied as --tau-per says (the paper's 0.01)"""
+    tau_per: Literal["env-step", "update"] = "update"
+    """where --tau applies: update (the authors' code: once per learning update) or env-step (the paper's
+    text, "at each time-step": 10x faster here, and MQF's Q diverged with it: docs/continuous.md)"""
     tau_every_step: bool = False
     """with --tau-per env-step: if toggled, soft-update the target every env step; else once per update with
     the compounded rate 1-(1-tau)^train_frequency (the same result: the online net only changes at updates)"""
-    td_loss: Literal["squared", "huber"] = "squared"
-    """TD loss: squared (the paper's text) or huber with --huber-delta (the authors' code: smooth L1, delta 1)"""
+    td_loss: Literal["squared", "huber"] = "huber"
+    """TD loss: huber with --huber-delta (the authors' code: smooth L1, delta 1) or squared (the paper's
+    text); Huber with --tau-per update was the stable pair in the ablation (docs/continuous.md)"""
     huber_delta: float = 1.0
     """the Huber loss's delta: quadratic for |TD error| <= delta, linear beyond"""
     max_grad_norm: float | None = None
