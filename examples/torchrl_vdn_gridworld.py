@@ -3,13 +3,16 @@ TorchRL's PettingZooWrapper, with the team reward taken from a relational graph 
 same script trains VDN (--graph vdn) or CA-VDN (--graph green_priority) and breaks green at a chosen frame.
 
     pip install -r examples/requirements-torchrl.txt     # torchrl + tensordict, next to the pinned torch
-    python examples/torchrl_vdn_gridworld.py --frames 150000 --malfunction-frame 75000
+    python examples/torchrl_vdn_gridworld.py --frames 25000
+    python examples/torchrl_vdn_gridworld.py --graph green_priority --frames 150000 --malfunction-frame 50000
 
 It is an interop example, not one of the reference scripts: TorchRL's learner, replay and collector; this
 repository's environment (envs.gridworld_parallel_env) and relational graph (relational.team_reward) only.
 
-Measured on this project's machine (one core, shared with two training runs), seed 0, VDN graph,
-150000 frames (6000 episodes) without a malfunction: MEASURED.
+Measured on this project's machine (one core, shared with two training runs), seed 0, the first command
+(VDN graph, 25000 frames = 1000 episodes, no malfunction): greedy per-agent rewards [6, 6, 6, 5], sum 23
+(the optimum is 24), in 177 s; vdn_ca.py runs 1000 episodes in about 13 s (bench/README.md). The
+CA-VDN command with a malfunction was not measured.
 """
 
 import argparse
@@ -34,7 +37,7 @@ from relational import graph_pair, team_reward
 
 p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
 p.add_argument("--graph", default="vdn", help="relational graph: vdn, green_priority, ... (relational.py)")
-p.add_argument("--frames", type=int, default=150_000, help="env steps in total (25 per episode)")
+p.add_argument("--frames", type=int, default=25_000, help="env steps in total (25 per episode)")
 p.add_argument(
     "--malfunction-frame", type=int, default=0, help="green fails after this many frames (0: never)"
 )
