@@ -300,7 +300,7 @@ def test_custom_layout_and_options():
     for kwargs, message in [
         ({"max_steps": 0}, "max_steps"),
         ({"push_reward": float("nan")}, "push_reward"),
-        ({"render_mode": "human"}, "render_mode"),
+        ({"render_mode": "video"}, "render_mode"),
     ]:
         with pytest.raises(ValueError, match=message):
             GridWorld(**kwargs)
