@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -150,29 +151,75 @@ def curve(before, after, malfunction=100, step=10):
 def test_recovery_on_a_ramp():
     # drops from 24 to -100 at episode 110, climbs linearly to 0 at episode 160, stays there
     rows = curve([24.0] * 10, [-100, -80, -60, -40, -20, 0, 0, 0, 0, 0])
-    m = report.recovery_metrics(rows, 100, final_k=5, fraction=0.9)
-    assert m["drop"] == 124.0
-    assert (m["final"], m["low"], m["threshold"]) == (0.0, -100.0, -10.0)
-    assert m["recovery_episodes"] == 60.0  # episode 160 is the first at or above -10
+    m = report.recovery_metrics(rows, 100, final_k=5, target=-10.0, drop_window=30)
+    assert m["drop"] == 124.0 and m["final"] == 0.0  # 24 before, lowest -100 within 30 episodes after
+    assert m["episodes_to_target"] == 60.0  # episode 160 is the first at or above -10
     assert m["auc_per_episode"] == pytest.approx(-2500 / 90)  # ramp area 50 * -50, over 110..200
+    assert math.isnan(report.recovery_metrics(rows, 100)["episodes_to_target"])  # no target: no metric
 
 
-def test_recovery_with_negative_final_level_counts_from_the_low_point():
-    # a mild dip, a collapse to -300, then a settle at -240: "regained" only at episode 140
-    rows = curve([24.0] * 3, [-50, -300, -250, -240, -240, -240, -240, -240, -240, -240])
-    m = report.recovery_metrics(rows, 100, final_k=5, fraction=0.9)
-    assert m["drop"] == 74.0 and m["final"] == -240.0 and m["threshold"] == pytest.approx(-246.0)
-    assert m["recovery_episodes"] == 40.0
-    assert m["auc_per_episode"] == pytest.approx((-1750 - 2750 - 2450 - 240 * 60) / 90)
+def test_drop_is_taken_over_the_stated_window():
+    # evals before at episodes 10, 20, 30; after: a mild dip at 110, a collapse at 120
+    rows = curve([20.0, 24.0, 28.0], [-50, -300, -250, -240, -240, -240, -240, -240, -240, -240])
+    # a 10-episode window: no eval before in it (the last one stands in), only the dip after
+    assert report.recovery_metrics(rows, 100, drop_window=10)["drop"] == 28.0 + 50
+    # 85 episodes: the evals at 20 and 30 (mean 26) before, the collapse after
+    assert report.recovery_metrics(rows, 100, drop_window=85)["drop"] == 26.0 + 300
+    m = report.recovery_metrics(rows, 100, final_k=5, target=-245.0)
+    assert m["final"] == -240.0 and m["episodes_to_target"] == 10.0  # absolute: the -50 at 110 clears it
+    assert math.isnan(report.recovery_metrics(rows, 100, target=0.0)["episodes_to_target"])  # never: censored
 
 
 def test_recovery_edge_cases():
-    flat = report.recovery_metrics(curve([5.0] * 3, [5.0] * 4), 100, final_k=2)
-    assert flat["drop"] == 0.0 and flat["recovery_episodes"] == 10.0 and flat["auc_per_episode"] == 5.0
-    falling = report.recovery_metrics(curve([5.0] * 3, [4.0, 3.0, 2.0, 1.0]), 100, final_k=2)
-    assert math.isnan(falling["recovery_episodes"])  # its minimum is its last row: not recovered
+    flat = report.recovery_metrics(curve([5.0] * 3, [5.0] * 4), 100, final_k=2, target=5.0)
+    assert flat["drop"] == 0.0 and flat["episodes_to_target"] == 10.0 and flat["auc_per_episode"] == 5.0
+    falling = report.recovery_metrics(curve([5.0] * 3, [4.0, 3.0, 2.0, 1.0]), 100, final_k=2, target=4.5)
+    assert math.isnan(falling["episodes_to_target"])  # never reaches 4.5: censored
     nothing_after = report.recovery_metrics(curve([5.0] * 3, []), 100)
     assert all(math.isnan(v) for v in nothing_after.values())
+
+
+def test_rescue_metrics_from_the_consumed_flags():
+    rows = curve([24.0] * 3, [-30.0, -20.0, 22.0, 22.0, 5.0])
+    for r, flag in zip(rows[3:], [False, False, True, True, False], strict=True):
+        r["consumed"] = {"green": flag, "blue": True}
+    m = report.recovery_metrics(rows, 100, agent="green")
+    assert m["first_rescue"] == 30.0 and m["rescue_share"] == pytest.approx(2 / 5)
+    never = report.recovery_metrics([r | {"consumed": {"green": False}} for r in rows], 100, agent="green")
+    assert math.isnan(never["first_rescue"]) and never["rescue_share"] == 0.0
+
+
+# ---------------------------------------------------------------- statistics for bimodal outcomes
+def test_wilson_interval_known_values():
+    # 10/10: [0.7225, 1]; 4/10: [0.1682, 0.6873]; 0/10: [0, 0.2775] (Wilson 1927, z = 1.96)
+    assert report.wilson(10, 10) == pytest.approx((0.72247, 1.0), abs=1e-4)
+    assert report.wilson(4, 10) == pytest.approx((0.16818, 0.68732), abs=1e-4)
+    assert report.wilson(0, 10) == pytest.approx((0.0, 0.27753), abs=1e-4)
+    assert all(math.isnan(v) for v in report.wilson(0, 0))
+
+
+def test_censored_median_counts_the_never_rescued_as_latest():
+    nan = math.nan
+    assert report.censored_quantiles([300.0, 100.0, 200.0, nan]) == [100.0, 200.0, 300.0]
+    assert report.censored_quantiles([100.0, 200.0, nan]) == [100.0, 200.0, math.inf]
+    assert report.censored_quantiles([100.0, nan, nan])[1] == math.inf  # fewer than half: not reached
+    assert report.episodes_text([100.0, nan, nan]) == "not reached [100, not reached] (2 of 3 never)"
+
+
+def test_iqm_and_bootstrap():
+    assert report.iqm(np.arange(1.0, 9.0)) == 4.5  # the middle four of 1..8
+    assert report.iqm([1.0, 2.0, 3.0, 1000.0]) == 2.5  # an outlying seed does not move it
+    lo, hi = report.bootstrap_ci((np.array([1.0, 2.0, 3.0, 4.0, 5.0]),), np.mean)
+    assert 1.0 <= lo < 3.0 < hi <= 5.0
+
+
+def test_compare_two_methods():
+    a, b = [10.0, 11.0, 12.0, 13.0, 14.0], [0.0, 1.0, 2.0, 3.0, 4.0]
+    c = report.compare_two(a, b)
+    assert c["diff"] == 10.0 and 0 < c["lo"] <= 10.0 <= c["hi"] < 20
+    assert c["p"] == pytest.approx(2 / 252, rel=1e-6)  # exact: one of C(10,5) orderings each way
+    censored = report.compare_two([100.0, 200.0, 300.0], [math.nan, math.nan, 400.0], np.median)
+    assert censored["diff"] == -math.inf  # more than half of B never: an infinite gap in the medians
 
 
 # ---------------------------------------------------------------- tables and figures
@@ -207,7 +254,8 @@ def test_tables_and_figures_on_synthetic_logs(tmp_path):
     assert (
         "Student-t" in md1 and "seeds 1–3 (n=3)" in md1 and "200 episodes, malfunction at episode 100" in md1
     )
-    assert "-240.00 ± 72.87" in md1 and "6.00 ± 2.48" in md1  # paper VDN sum; our CA-VDN blue
+    assert "-240.00 ± 72.87" in md1  # the paper's VDN sum; ours, with 3 seeds, per seed:
+    assert "5.00 / 7.00 / 6.00 (per seed)" in md1
 
     t2 = {(r["method"], r["phase"]): r for r in read_csv(out / "table2.csv")}
     after = t2[("CA-MQF", "after")]  # 190, 200, 210: mean 200, s = 10
@@ -221,8 +269,11 @@ def test_tables_and_figures_on_synthetic_logs(tmp_path):
     # every grid seed's eval curve: 24 before, -100 at 110 rising by 8 per row to -28 at 200 (final_k=10)
     assert float(rec["VDN"]["drop"]) == 124.0 and float(rec["VDN"]["final"]) == pytest.approx(-64.0)
     assert float(rec["VDN"]["auc_per_episode"]) == pytest.approx(-64.0)  # a straight line: its midpoint
-    # threshold -100 + 0.9 * 36 = -67.6: first reached at -68 + 8 = -60, episode 160
-    assert float(rec["CA-VDN"]["recovery_episodes"]) == 60.0
+    # the absolute target 0.9 * 22 = 19.8 is never reached by these curves: censored
+    assert rec["CA-VDN"]["episodes_to_target_median"] == "inf"
+    assert (
+        (out / "rescue.md").exists() and (out / "comparison.md").exists() and (out / "aggregate.md").exists()
+    )
     assert len(read_csv(out / "runs.csv")) == 9
     for name in ("fig_gridworld_curves.png", "fig_ant_curves.png", "fig_ant_trajectories.png"):
         png = out / name

@@ -41,6 +41,7 @@ from pathlib import Path
 
 import numpy as np
 import tyro
+from scipy import stats
 
 
 @dataclass
@@ -57,7 +58,11 @@ class Args:
     final_k: int = 10
     """the final level of a learning curve is the mean of its last FINAL_K eval rows"""
     recovery_fraction: float = 0.9
-    """recovered = back this fraction of the way from the post-malfunction minimum to the final level"""
+    """recovered = the greedy team return first reaches this fraction of the post-malfunction optimum"""
+    gridworld_optimum_after: float = 22.0
+    """the grid-world's best team return after the malfunction (22: the rescue, with push reward 1)"""
+    drop_window: int = 500
+    """drop = mean eval over this many episodes before the malfunction - lowest eval this many after"""
     figures: bool = True
     """draw the PNG figures (--no-figures: tables only)"""
     dpi: int = 100
@@ -69,7 +74,10 @@ GRID_METHODS = ("IDQN", "VDN", "CA-VDN")
 ANT_METHODS = ("IQF", "MQF", "CA-MQF", "MADDPG")
 GRID_AGENTS = ("blue", "red", "orange", "green")
 PAPER_ANT_AGENTS = 4  # the paper's "team reward" is the shared episode return summed over 4 agents
-CI_NOTE = "± = 95% CI over seeds, Student-t: t<sub>0.975,n−1</sub>·s/√n."
+CI_NOTE = (
+    "± = 95% CI over seeds, Student-t: t<sub>0.975,n−1</sub>·s/√n; with fewer than 5 seeds the per-seed "
+    "values instead (a t-interval on 3 values, or on outcomes that fall into two clusters, says little)."
+)
 
 # The paper's tables as printed (mean±95% CI). Table I: 10 runs; columns IDQN, VDN, CA-VDN before the
 # malfunction, then the same after it. Table II: 3 runs; "team reward" (4x the shared episode return)
@@ -156,39 +164,95 @@ def mean_ci(values, level: float = 0.95, axis: int = 0):
     return mean, half, n
 
 
+def wilson(k: int, n: int, level: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval of a success rate k/n (sensible at k = 0 or n, unlike p ± z sqrt(p(1-p)/n))."""
+    if n == 0:
+        return math.nan, math.nan
+    z, p = float(stats.norm.ppf(0.5 + level / 2)), k / n
+    centre, half = p + z * z / (2 * n), z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return max(0.0, (centre - half) / (1 + z * z / n)), min(1.0, (centre + half) / (1 + z * z / n))
+
+
+def censored_quantiles(times, qs=(0.25, 0.5, 0.75)) -> list[float]:
+    """Quantiles of event times where NaN means the event never came (censored at the run's end): such
+    runs count as later than any observed time, so a quantile beyond the observed share is inf."""
+    x = np.sort([t if np.isfinite(t) else math.inf for t in np.asarray(times, dtype=float)])
+    return [float(np.quantile(x, q, method="inverted_cdf")) if len(x) else math.nan for q in qs]
+
+
+def iqm(x) -> float:
+    """Interquartile mean: the mean of the middle 50% of the values (Agarwal et al., 2021)."""
+    return float(stats.trim_mean(np.asarray(x, dtype=float), 0.25))
+
+
+def bootstrap_ci(samples: tuple, statistic, level: float = 0.95) -> tuple[float, float]:
+    """Percentile bootstrap CI over runs (one stratum per table: the runs of one method and env)."""
+    if min(len(s) for s in samples) < 2:
+        return math.nan, math.nan
+    res = stats.bootstrap(samples, statistic, n_resamples=10_000, confidence_level=level, method="percentile",
+                          vectorized=False, rng=np.random.default_rng(0))  # fmt: skip
+    return float(res.confidence_interval.low), float(res.confidence_interval.high)
+
+
+def compare_two(a, b, statistic=np.mean) -> dict:
+    """A against B: the difference of the statistic, its bootstrap CI, and the two-sided Mann-Whitney U
+    test's p (ranks, so censored times, inf, count as the latest)."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    a, b = np.where(np.isnan(a), math.inf, a), np.where(np.isnan(b), math.inf, b)
+    if len(a) == 0 or len(b) == 0:
+        return {"diff": math.nan, "lo": math.nan, "hi": math.nan, "p": math.nan}
+    diff = float(statistic(a) - statistic(b))
+    lo, hi = bootstrap_ci((a, b), lambda x, y: statistic(x) - statistic(y))
+    p = (
+        float(stats.mannwhitneyu(a, b, alternative="two-sided").pvalue)
+        if len(a) > 1 and len(b) > 1
+        else math.nan
+    )
+    return {"diff": diff, "lo": lo, "hi": hi, "p": p}
+
+
 # ---------------------------------------------------------------- recovery metrics
 def recovery_metrics(
-    rows: list[dict], malfunction_episode: float, final_k: int = 10, fraction: float = 0.9
-) -> dict:
+    rows: list[dict], malfunction_episode: float, final_k: int = 10, target: float | None = None,
+    drop_window: float = 500, agent: str | None = None,
+) -> dict:  # fmt: skip
     """Recovery of one run from its "eval" rows (see the module docstring for the definitions).
 
-    Returns drop, final, low, threshold, recovery_episodes (counted from malfunction_episode) and
-    auc_per_episode; NaN where a phase has no rows.
+    Returns drop, final, episodes_to_target (NaN if target is None or never reached), auc_per_episode,
+    and, with `agent` (the malfunctioning one, on logs with per-agent "consumed" flags), first_rescue
+    (episodes from the malfunction to the first eval where it consumed a resource; NaN: never) and
+    rescue_share (the share of post-malfunction evals where it did). NaN where a phase has no rows.
     """
     rows = sorted((r for r in rows if r.get("kind", "eval") == "eval"), key=lambda r: r["episode"])
     before = [r for r in rows if r.get("phase") == "before"]
     after = [r for r in rows if r.get("phase") == "after"]
-    out = dict.fromkeys(
-        ("drop", "final", "low", "threshold", "recovery_episodes", "auc_per_episode"), math.nan
-    )
+    keys = ("drop", "final", "episodes_to_target", "auc_per_episode", "first_rescue", "rescue_share")
+    out = dict.fromkeys(keys, math.nan)
     if not after:
         return out
     ep = np.array([r["episode"] for r in after], dtype=float)
     ret = np.array([_num(r.get("team_return")) for r in after])
     if before:
-        out["drop"] = _num(before[-1].get("team_return")) - ret[0]
-    i_low = int(np.nanargmin(ret))
-    final, low = float(np.nanmean(ret[-final_k:])), float(ret[i_low])
-    threshold = low + fraction * (final - low)
-    # "regains" counts from the low point on: a curve that dips, then collapses, has not recovered yet
-    reached = i_low + np.flatnonzero(ret[i_low:] >= threshold - 1e-9 * max(1.0, abs(threshold)))
-    out.update(final=final, low=low, threshold=threshold)
-    if reached.size:
-        out["recovery_episodes"] = float(ep[reached[0]] - malfunction_episode)
+        level = [
+            _num(r.get("team_return")) for r in before if r["episode"] > malfunction_episode - drop_window
+        ]
+        low = ret[ep <= malfunction_episode + drop_window]
+        if low.size:
+            out["drop"] = float(np.mean(level or [_num(before[-1].get("team_return"))]) - np.min(low))
+    out["final"] = float(np.nanmean(ret[-final_k:]))
+    if target is not None:
+        reached = np.flatnonzero(ret >= target - 1e-9 * max(1.0, abs(target)))
+        if reached.size:
+            out["episodes_to_target"] = float(ep[reached[0]] - malfunction_episode)
     span = ep[-1] - ep[0]
     out["auc_per_episode"] = float(
         ret[0] if span == 0 else np.sum(np.diff(ep) * (ret[1:] + ret[:-1]) / 2) / span
     )
+    if agent is not None and all(isinstance(r.get("consumed"), dict) for r in after):
+        rescued = np.array([bool(r["consumed"].get(agent)) for r in after])
+        out["rescue_share"] = float(rescued.mean())
+        if rescued.any():
+            out["first_rescue"] = float(ep[np.argmax(rescued)] - malfunction_episode)
     return out
 
 
@@ -225,6 +289,10 @@ class Run:
     @property
     def evals(self) -> list[dict]:
         return [r for r in self.rows if r.get("kind") == "eval"]
+
+    @property
+    def malfunction_agent(self) -> str | None:
+        return self.config.get("malfunction_agent")
 
 
 def _num(x) -> float:
@@ -302,7 +370,7 @@ def load_runs(runs_dir: Path, include: list[str], warn) -> tuple[list[Run], list
 def group_runs(runs: list[Run]) -> dict[tuple[str, str], list[Run]]:
     """{(env_id, method): runs}, in the paper's method order; ValueError if one group mixes budgets."""
     groups: dict[tuple[str, str], list[Run]] = {}
-    for r in runs:
+    for r in sorted(runs, key=lambda r: (r.seed is None, r.seed if isinstance(r.seed, int) else 0, r.name)):
         groups.setdefault((r.env_id, r.method), []).append(r)
     for (env_id, method), rs in groups.items():
         budgets = {}
@@ -327,6 +395,31 @@ def fmt(mean, half, n) -> str:
     if n == 0 or not np.isfinite(mean):
         return "—"
     return f"{mean:.2f} (n=1)" if n < 2 else f"{mean:.2f} ± {half:.2f}"
+
+
+PER_SEED_BELOW = 5  # fewer seeds than this: the values themselves, not an interval
+
+
+def cell(values, scale: float = 1.0) -> str:
+    """mean ± 95% t-CI for n >= 5 seeds; the per-seed values (in seed order) below that."""
+    values = [scale * v for v in values if np.isfinite(v)]
+    if 1 < len(values) < PER_SEED_BELOW:
+        return " / ".join(f"{v:.2f}" for v in values) + " (per seed)"
+    return fmt(*mean_ci(values))
+
+
+def rate(k: int, n: int) -> str:
+    lo, hi = wilson(k, n)
+    return "—" if n == 0 else f"{k}/{n} [{lo:.2f}, {hi:.2f}]"
+
+
+def episodes_text(times) -> str:
+    """Median [IQR] of censored event times, 'not reached' for an infinite quantile, and how many never."""
+    if not len(times):
+        return "—"
+    q1, med, q3 = (("not reached" if math.isinf(q) else f"{q:.0f}") for q in censored_quantiles(times))
+    never = int(np.sum(~np.isfinite(np.asarray(times, dtype=float))))
+    return f"{med} [{q1}, {q3}]" + (f" ({never} of {len(times)} never)" if never else "")
 
 
 def fmt_paper(v) -> str:
@@ -376,9 +469,10 @@ def table1(groups: dict) -> tuple[str, list[str], list[list]]:
             for m in methods:
                 rs = grid.get(m, [])
                 key = (lambda t: t["team_return"]) if agent == "sum" else (lambda t, a=agent: t["returns"][a])
-                mean, half, n = mean_ci([_num(key(r.summary[phase])) for r in rs])
+                values = [_num(key(r.summary[phase])) for r in rs]
+                mean, half, n = mean_ci(values)
                 paper = PAPER_TABLE1[phase].get(m, {}).get(agent)
-                row += [fmt(mean, half, n), fmt_paper(paper)]
+                row += [cell(values), fmt_paper(paper)]
                 csv_rows.append([phase, agent, m, n, mean, half, *(paper or ("", ""))])
             rows.append(row)
     md = "\n\n".join(
@@ -408,18 +502,15 @@ def table2(groups: dict) -> tuple[str, list[str], list[list]]:
         scale = len(rs[0].agents) if rs and rs[0].agents else PAPER_ANT_AGENTS
         label = m if len(env_ids) <= 1 else f"{m} [{env}]"
         for phase in ("before", "after"):
-            ret, half, n = mean_ci([_num(r.summary[phase]["team_return"]) for r in rs])
-            dist, dhalf, _ = mean_ci([_num(r.summary[phase].get("origin_distance")) for r in rs])
+            rets = [_num(r.summary[phase]["team_return"]) for r in rs]
+            dists = [_num(r.summary[phase].get("origin_distance")) for r in rs]
+            ret, half, n = mean_ci(rets)
+            dist, dhalf, _ = mean_ci(dists)
             p_ret, p_dist = PAPER_TABLE2[phase].get(m, (None, None))
             p_plain = None if p_ret is None else (p_ret[0] / PAPER_ANT_AGENTS, p_ret[1] / PAPER_ANT_AGENTS)
-            cells = [
-                fmt(ret, half, n),
-                fmt_paper(p_plain),
-                fmt(scale * ret, scale * half, n),
-                fmt_paper(p_ret),
-            ]
+            cells = [cell(rets), fmt_paper(p_plain), cell(rets, scale), fmt_paper(p_ret)]
             rows.append(
-                [label if phase == "before" else "", phase, n, *cells, fmt(dist, dhalf, n), fmt_paper(p_dist)]
+                [label if phase == "before" else "", phase, n, *cells, cell(dists), fmt_paper(p_dist)]
             )
             ours = [ret, half, scale * ret, scale * half, dist, dhalf]
             csv_rows.append([m, env, phase, n, *ours, *(p_ret or ("", "")), *(p_dist or ("", ""))])
@@ -440,48 +531,201 @@ def table2(groups: dict) -> tuple[str, list[str], list[list]]:
     return md, cols, csv_rows
 
 
-RECOVERY_KEYS = ("drop", "final", "recovery_episodes", "auc_per_episode")
+RECOVERY_KEYS = ("drop", "final", "episodes_to_target", "auc_per_episode", "first_rescue", "rescue_share")
 
 
-def recovery_table(groups: dict, final_k: int, fraction: float) -> tuple[str, list[str], list[list]]:
-    header = ["Method", "Env", "n", "Drop at malfunction", f"Final level (last {final_k} evals)"]
-    header += [f"Episodes to {fraction:.0%} recovery", "Post-malfunction AUC / episode"]
+def target_of(env_id: str, args_target: float, fraction: float) -> float | None:
+    """The absolute recovery threshold: a fraction of the post-malfunction optimum, where one is known."""
+    return fraction * args_target if env_id == "gridworld" else None
+
+
+def per_run_metrics(rs: list[Run], opts: dict) -> list[dict]:
+    return [recovery_metrics(r.evals, r.budget[1], opts["final_k"], target_of(r.env_id, opts["optimum"],
+            opts["fraction"]), opts["drop_window"], r.malfunction_agent) for r in rs]  # fmt: skip
+
+
+def recovery_table(groups: dict, opts: dict) -> tuple[str, list[str], list[list]]:
+    frac, optimum, window = opts["fraction"], opts["optimum"], opts["drop_window"]
+    header = ["Method", "Env", "n", f"Drop (window {window})", f"Final level (last {opts['final_k']} evals)"]
+    header += [f"Episodes to {frac:g} × optimum: median [IQR]", "Post-malfunction AUC / episode"]
     rows, csv_rows = [], []
     for (env, m), rs in groups.items():
-        per_run = [recovery_metrics(r.evals, r.budget[1], final_k, fraction) for r in rs]
-        stats = [mean_ci([p[k] for p in per_run if np.isfinite(p[k])]) for k in RECOVERY_KEYS]
-        cells = [fmt(*s) for s in stats]
-        recovered = stats[RECOVERY_KEYS.index("recovery_episodes")][2]
-        if recovered < len(rs):
-            cells[RECOVERY_KEYS.index("recovery_episodes")] += f" ({recovered}/{len(rs)} recovered)"
-        rows.append([m, env, len(rs), *cells])
-        csv_rows.append([m, env, len(rs), *(v for s in stats for v in s[:2])])
+        per_run = per_run_metrics(rs, opts)
+        col = {k: [p[k] for p in per_run] for k in RECOVERY_KEYS}
+        to_target = episodes_text(col["episodes_to_target"]) if env == "gridworld" else "— (no known optimum)"
+        rows.append(
+            [m, env, len(rs), cell(col["drop"]), cell(col["final"]), to_target, cell(col["auc_per_episode"])]
+        )
+        stats_ = [
+            mean_ci([v for v in col[k] if np.isfinite(v)]) for k in ("drop", "final", "auc_per_episode")
+        ]
+        med = censored_quantiles(col["episodes_to_target"])[1] if env == "gridworld" else math.nan
+        csv_rows.append([m, env, len(rs), *(v for st in stats_ for v in st[:2]), med])
     md = "\n\n".join(
         [
             "**Recovery after the malfunction (greedy eval team return; not reported in the paper).**",
             md_table(header, rows),
-            f"{CI_NOTE} Drop: last eval before the malfunction minus the first eval after it (positive = "
-            f"return lost). Final level: mean of the last {final_k} eval rows. Episodes to recovery: from the "
-            f"malfunction to the first eval, at or after the post-malfunction minimum (low), that reaches "
-            f"low + {fraction:g}·(final − low) (a relative measure: read it next to the final level; runs "
-            "that never reach it after their minimum have not recovered and are left out of its mean). AUC / episode: "
+            f"{CI_NOTE} Drop: the mean eval over the {window} episodes before the malfunction minus the lowest "
+            f"eval in the {window} episodes after it (positive = return lost). Final level: mean of the last "
+            f"{opts['final_k']} eval rows. Episodes to target: from the malfunction to the first eval whose team "
+            f"return reaches {frac:g} × the post-malfunction optimum ({optimum:g} on the grid-world, so "
+            f"{frac * optimum:g}); runs that never reach it are censored (counted as later than any run "
+            "that did), and the median is 'not reached' when fewer than half did. AUC / episode: the "
             "trapezoidal area under the post-malfunction eval curve divided by the episodes it spans. "
             f"{protocol_text(groups)}",
         ]
     )
-    cols = ["method", "env_id", "n"] + [f"{k}{s}" for k in RECOVERY_KEYS for s in ("", "_ci95_t")]
+    cols = ["method", "env_id", "n", "drop", "drop_ci95_t", "final", "final_ci95_t", "auc_per_episode",
+            "auc_per_episode_ci95_t", "episodes_to_target_median"]  # fmt: skip
     return md, cols, csv_rows
 
 
-def runs_rows(groups: dict, final_k: int, fraction: float) -> tuple[list[str], list[list]]:
+def rescue_table(groups: dict, opts: dict) -> tuple[str, list[str], list[list]]:
+    """Grid-world success rates (Wilson), time to the first rescue (censored), share of rescued evals."""
+    optimum = opts["optimum"]
+    header = [
+        "Method",
+        "n",
+        "Failed agent rescued at the end",
+        f"Team at the optimum ({optimum:g}) at the end",
+    ]
+    header += [
+        "Episodes to the first rescue: median [IQR]",
+        "Share of post-malfunction evals with the rescue",
+    ]
+    rows, csv_rows = [], []
+    for (env, m), rs in groups.items():
+        if env != "gridworld":
+            continue
+        per_run = per_run_metrics(rs, opts)
+        rescued = sum(bool(r.summary["after"].get("consumed", {}).get(r.malfunction_agent)) for r in rs)
+        optimal = sum(_num(r.summary["after"]["team_return"]) >= optimum - 1e-9 for r in rs)
+        first = [p["first_rescue"] for p in per_run]
+        share = [p["rescue_share"] for p in per_run]
+        lo, hi = (
+            bootstrap_ci((np.asarray(share),), np.mean) if len(share) >= PER_SEED_BELOW else (math.nan,) * 2
+        )
+        share_text = (
+            cell(share) if len(share) < PER_SEED_BELOW else f"{np.mean(share):.2f} [{lo:.2f}, {hi:.2f}]"
+        )
+        rows.append(
+            [m, len(rs), rate(rescued, len(rs)), rate(optimal, len(rs)), episodes_text(first), share_text]
+        )
+        q1, med, q3 = censored_quantiles(first)
+        csv_rows.append([m, len(rs), rescued, *wilson(rescued, len(rs)), optimal, *wilson(optimal, len(rs)),
+                         med, q1, q3, int(np.sum(~np.isfinite(first))), float(np.mean(share)), lo, hi])  # fmt: skip
+    md = "\n\n".join(
+        [
+            "**The rescue (grid-world): how often, and how soon, the failed agent is brought to a resource.**",
+            md_table(header, rows),
+            "Rescued: the failed agent consumed a resource in the run's final greedy test episode; optimum: the "
+            "team return of that episode reached the post-malfunction optimum. Rates k/n with 95% Wilson "
+            "intervals. First rescue: episodes from the malfunction to the first greedy eval in which the failed "
+            "agent consumed a resource; runs that never did are censored (counted as later than every run that "
+            "did). Share: the fraction of a run's post-malfunction evals with the rescue, mean over runs with a "
+            f"95% percentile-bootstrap CI over runs. {protocol_text({k: v for k, v in groups.items() if k[0] == 'gridworld'})}",
+        ]
+    )
+    cols = ["method", "n", "rescued", "rescued_lo", "rescued_hi", "optimal", "optimal_lo", "optimal_hi",
+            "first_rescue_median", "first_rescue_q1", "first_rescue_q3", "never_rescued", "rescue_share",
+            "rescue_share_lo", "rescue_share_hi"]  # fmt: skip
+    return md, cols, csv_rows
+
+
+PAIRS = {"gridworld": [("CA-VDN", "VDN"), ("CA-VDN", "IDQN"), ("VDN", "IDQN")],
+         "ant": [("CA-MQF", "MQF"), ("CA-MQF", "IQF"), ("CA-MQF", "MADDPG")]}  # fmt: skip
+
+
+def comparison_table(groups: dict, opts: dict) -> tuple[str, list[str], list[list]]:
+    """Method A against method B on each env: difference, bootstrap CI and Mann-Whitney p per metric."""
+    header = ["A vs B", "Env", "n (A, B)", "Metric", "A − B", "95% bootstrap CI", "Mann–Whitney p"]
+    metrics = [("auc_per_episode", "post-malfunction AUC / episode", np.mean),
+               ("final", "final level", np.mean),
+               ("first_rescue", "episodes to the first rescue (median)", np.median),
+               ("rescue_share", "share of evals with the rescue", np.mean)]  # fmt: skip
+    rows, csv_rows = [], []
+    envs = sorted({env for env, _ in groups})
+    for env in envs:
+        per_method = {m: per_run_metrics(rs, opts) for (e, m), rs in groups.items() if e == env}
+        for a, b in PAIRS["gridworld" if env == "gridworld" else "ant"]:
+            if a not in per_method or b not in per_method:
+                continue
+            for key, label, statistic in metrics:
+                va, vb = [p[key] for p in per_method[a]], [p[key] for p in per_method[b]]
+                if key in ("first_rescue", "rescue_share") and env != "gridworld":
+                    continue
+                if key != "first_rescue":
+                    va, vb = [v for v in va if np.isfinite(v)], [v for v in vb if np.isfinite(v)]
+                c = compare_two(va, vb, statistic)
+                ci = "—" if not np.isfinite(c["lo"]) else f"[{c['lo']:.2f}, {c['hi']:.2f}]"
+                if len(va) < PER_SEED_BELOW or len(vb) < PER_SEED_BELOW:
+                    ci = "— (fewer than 5 seeds)"
+                p = "—" if not np.isfinite(c["p"]) else f"{c['p']:.3f}"
+                rows.append([f"{a} vs {b}", env, f"{len(va)}, {len(vb)}", label, f"{c['diff']:.2f}", ci, p])
+                csv_rows.append([a, b, env, len(va), len(vb), key, c["diff"], c["lo"], c["hi"], c["p"]])
+    md = "\n\n".join(
+        [
+            "**Method against method: the difference, its bootstrap CI and a rank test.**",
+            md_table(header, rows),
+            "A − B: the difference of the means (of the medians for the episodes to the first rescue, where a run "
+            "that never rescued counts as infinitely late: an infinite difference means more than half of one "
+            "method's runs never did). CI: 95% percentile bootstrap, resampling each method's runs separately "
+            "(10000 resamples, seed 0). p: two-sided Mann–Whitney U test on the per-run values (ranks, so a "
+            "never-rescued run is the latest). Per-run values are those of the recovery and rescue tables.",
+        ]
+    )
+    cols = ["a", "b", "env_id", "n_a", "n_b", "metric", "diff", "ci_lo", "ci_hi", "mannwhitney_p"]
+    return md, cols, csv_rows
+
+
+def aggregate_table(groups: dict, opts: dict) -> tuple[str, list[str], list[list]]:
+    """IQM of each run's final level with a bootstrap CI (Agarwal et al., 2021), per method and env."""
+    header = ["Method", "Env", "n", "IQM of the final level", "95% bootstrap CI", "Mean", "Median"]
+    rows, csv_rows = [], []
+    for (env, m), rs in groups.items():
+        finals = np.array([p["final"] for p in per_run_metrics(rs, opts)], dtype=float)
+        finals = finals[np.isfinite(finals)]
+        if not finals.size:
+            continue
+        lo, hi = bootstrap_ci((finals,), iqm) if finals.size >= PER_SEED_BELOW else (math.nan, math.nan)
+        ci = (
+            f"[{lo:.2f}, {hi:.2f}]"
+            if np.isfinite(lo)
+            else "— (per seed: " + ", ".join(f"{v:.2f}" for v in finals) + ")"
+        )
+        rows.append(
+            [
+                m,
+                env,
+                finals.size,
+                f"{iqm(finals):.2f}",
+                ci,
+                f"{finals.mean():.2f}",
+                f"{np.median(finals):.2f}",
+            ]
+        )
+        csv_rows.append([m, env, finals.size, iqm(finals), lo, hi, finals.mean(), float(np.median(finals))])
+    md = "\n\n".join(
+        [
+            f"**Final level (mean of each run's last {opts['final_k']} evals): interquartile mean over runs.**",
+            md_table(header, rows),
+            "IQM: the mean of the middle 50% of the runs' values (robust to one outlying seed, less noisy than "
+            "the median). CI: 95% percentile bootstrap over runs (10000 resamples, seed 0; each method and env "
+            "is one stratum), shown from 5 runs on. The performance profile (fig_profiles.png) draws, for "
+            "every threshold τ, the share of runs whose final level exceeds τ.",
+        ]
+    )
+    return md, ["method", "env_id", "n", "iqm", "iqm_lo", "iqm_hi", "mean", "median"], csv_rows
+
+
+def runs_rows(groups: dict, opts: dict) -> tuple[list[str], list[list]]:
     header = (
         "run_name method env_id seed total_episodes malfunction_episode before_team_return after_team_return"
     )
     header = header.split() + list(RECOVERY_KEYS)
     rows = []
     for rs in groups.values():
-        for r in rs:
-            rec = recovery_metrics(r.evals, r.budget[1], final_k, fraction)
+        for r, rec in zip(rs, per_run_metrics(rs, opts), strict=True):
             tests = [_num(r.summary[phase]["team_return"]) for phase in ("before", "after")]
             rows.append(
                 [r.name, r.method, r.env_id, r.seed, *r.budget, *tests, *(rec[k] for k in RECOVERY_KEYS)]
@@ -525,8 +769,11 @@ def grid_curves(plt, groups: dict):
             _, train = aligned(rs, lambda row, a=agent: (row.get("train_returns") or {}).get(a))
             band(ax, x, train, AGENT_COLORS.get(agent), f"{agent.capitalize()} Agent", test)
         ax.axvline(rs[0].budget[1], color="k", ls="--", lw=0.8)
+        ax.annotate("malfunction", (rs[0].budget[1], 1), xycoords=("data", "axes fraction"), xytext=(3, -12),
+                    textcoords="offset points", fontsize=7)  # fmt: skip
+        ax.set_yscale("symlog", linthresh=10)  # the post-malfunction range (-30..22) next to the -100 start
         ax.set(title=f"{m} (n={len(rs)})", xlabel="Episode #")
-    axes[0][0].set_ylabel("Average Reward")
+    axes[0][0].set_ylabel("Average reward (symlog: linear within ±10)")
     handles, labels = axes[0][0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="upper center", ncol=len(labels), frameon=False)
     fig.tight_layout(rect=(0, 0, 1, 0.9))
@@ -544,6 +791,8 @@ def ant_curves(plt, groups: dict):
         _, train = aligned(rs, lambda row: row.get("train_team_return"))
         band(ax, x, train, METHOD_COLORS.get(m), f"{m} (n={len(rs)})", test)
     ax.axvline(ant[0][1][0].budget[1], color="k", ls="--", lw=0.8, label="malfunction")
+    if {"MQF", "CA-MQF"} <= {m for m, _ in ant}:
+        ax.set_title("MQF = CA-MQF before the malfunction (drawn underneath)", fontsize=8)
     ax.set(xlabel="Episode #", ylabel="Episode return (plain; ×4 = paper scale)")
     ax.legend(fontsize=8)
     fig.tight_layout()
@@ -563,21 +812,51 @@ def ant_trajectories(plt, groups: dict):
     if not paths:
         return None
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.8), sharex=True, sharey=True)
+    styles = ("-", "--", ":", "-.")  # one line style per seed, one colour per method
     for m, i, phase, xy in paths:
         ax = axes[int(phase == "after")]
-        ax.plot(
-            xy[:, 0], xy[:, 1], color=METHOD_COLORS.get(m), lw=1.2, alpha=0.8, label=m if i == 0 else None
-        )
+        ax.plot(xy[:, 0], xy[:, 1], color=METHOD_COLORS.get(m), ls=styles[i % len(styles)], lw=1.2, alpha=0.8,
+                label=f"{m}, run {i + 1}")  # fmt: skip
     for ax, phase in zip(axes, ("before", "after"), strict=True):
         ax.plot(0, 0, "ko", ms=4)
+        ax.set_aspect("equal", adjustable="box")
         ax.set(title=f"{phase} the malfunction", xlabel="x (m)")
     axes[0].set_ylabel("y (m)")
-    axes[0].legend(fontsize=8)
+    axes[0].legend(fontsize=6, ncol=2)
     fig.tight_layout()
     return fig
 
 
-def figures(groups: dict, out: Path, dpi: int) -> list[Path]:
+def profiles(plt, groups: dict, opts: dict):
+    """Performance profiles: per env, the share of each method's runs whose final level exceeds tau."""
+    envs = sorted({env for env, _ in groups})
+    fig, axes = plt.subplots(1, len(envs), figsize=(4.2 * len(envs), 3.2), squeeze=False)
+    for ax, env in zip(axes[0], envs, strict=True):
+        finals = {
+            m: np.array([p["final"] for p in per_run_metrics(rs, opts)])
+            for (e, m), rs in groups.items()
+            if e == env
+        }
+        values = np.concatenate(list(finals.values()))
+        values = values[np.isfinite(values)]
+        if not values.size:
+            continue
+        taus = np.linspace(values.min() - 1, values.max() + 1, 200)
+        for m, f in finals.items():
+            color = METHOD_COLORS.get(
+                m, {"IDQN": "tab:gray", "VDN": "tab:orange", "CA-VDN": "tab:green"}.get(m)
+            )
+            ax.step(
+                taus, [(f > t).mean() for t in taus], where="post", color=color, label=f"{m} (n={len(f)})"
+            )
+        ax.set(title=env, xlabel=f"τ (final level, last {opts['final_k']} evals)", ylabel="share of runs > τ",
+               ylim=(-0.03, 1.03))  # fmt: skip
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def figures(groups: dict, out: Path, dpi: int, opts: dict) -> list[Path]:
     """Draw the figures the runs have data for; returns the PNG paths written."""
     import matplotlib
 
@@ -587,6 +866,7 @@ def figures(groups: dict, out: Path, dpi: int) -> list[Path]:
     style = "seaborn-v0_8-darkgrid"
     drawers = {"fig_gridworld_curves.png": grid_curves, "fig_ant_curves.png": ant_curves}
     drawers["fig_ant_trajectories.png"] = ant_trajectories
+    drawers["fig_profiles.png"] = lambda plt, groups: profiles(plt, groups, opts)
     written = []
     with plt.style.context(style if style in plt.style.available else "default"):
         for name, draw in drawers.items():
@@ -636,7 +916,13 @@ def report(args: Args) -> list[Path]:
         tables["table1"] = table1(groups)
     if any(env != "gridworld" for env, _ in groups):
         tables["table2"] = table2(groups)
-    tables["recovery"] = recovery_table(groups, args.final_k, args.recovery_fraction)
+    opts = {"final_k": args.final_k, "fraction": args.recovery_fraction, "optimum": args.gridworld_optimum_after,
+            "drop_window": args.drop_window}  # fmt: skip
+    tables["recovery"] = recovery_table(groups, opts)
+    if any(env == "gridworld" for env, _ in groups):
+        tables["rescue"] = rescue_table(groups, opts)
+    tables["comparison"] = comparison_table(groups, opts)
+    tables["aggregate"] = aggregate_table(groups, opts)
     for name, (md, header, rows) in tables.items():
         if incomplete:
             md += f"\n\nSkipped (incomplete, no summary.json): {', '.join(incomplete)}."
@@ -644,10 +930,10 @@ def report(args: Args) -> list[Path]:
         write_csv(out / f"{name}.csv", header, rows)
         written += [out / f"{name}.md", out / f"{name}.csv"]
         print(md + "\n")
-    write_csv(out / "runs.csv", *runs_rows(groups, args.final_k, args.recovery_fraction))
+    write_csv(out / "runs.csv", *runs_rows(groups, opts))
     written.append(out / "runs.csv")
     if args.figures:
-        written += figures(groups, out, args.dpi)
+        written += figures(groups, out, args.dpi, opts)
     print("wrote " + ", ".join(str(p) for p in written))
     return written
 
