@@ -324,7 +324,7 @@ def test_ca_mqf_smoke_run_writes_the_logging_contract(ca_run):
     "algo,method,options",
     [
         ("iqf", "IQF", ["--basis", "fourier", "--target-value", "top-mean", "--td-loss", "huber"]),
-        ("mqf", "MQF", ["--basis", "legendre", "--tau-every-step"]),
+        ("mqf", "MQF", ["--basis", "legendre", "--tau-per", "env-step", "--tau-every-step"]),
         ("mqf", "MQF", ["--bf16", "--tau-per", "update", "--target-value", "double", "--max-grad-norm", "1"]),
     ],
 )
