@@ -14,10 +14,12 @@ import random
 import sys
 import time
 from dataclasses import asdict, dataclass
+from typing import Literal
 
 import numpy as np
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 import tyro
 from torch.utils.tensorboard import SummaryWriter
 
@@ -74,6 +76,10 @@ class Args:
     # Algorithm specific arguments
     learning_rate: float = 1e-4
     """Adam's learning rate [inferred; 1e-3 lets VDN/CA-VDN lose their converged policy, see README]"""
+    td_loss: Literal["squared", "huber"] = "squared"
+    """the TD loss: squared (the paper's text) or huber with --huber-delta (for the sensitivity study)"""
+    huber_delta: float = 1.0
+    """the Huber loss's delta: quadratic for |TD error| <= delta, linear beyond"""
     buffer_size: int = 50000
     """the replay memory's capacity in time steps"""
     gamma: float = 0.99
@@ -112,7 +118,7 @@ def check_args(args: Args, agents: list[str]) -> None:
     """Raise ValueError naming the first bad option."""
     positive = ("total_episodes", "malfunction_episode", "eval_every", "checkpoint_every", "print_every")
     positive += ("buffer_size", "hidden_dim", "target_network_frequency", "batch_size", "train_iterations")
-    for name in (*positive, "exploration_episodes", "learning_rate"):
+    for name in (*positive, "exploration_episodes", "learning_rate", "huber_delta"):
         if not getattr(args, name) > 0:
             raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     if args.malfunction_episode >= args.total_episodes:
@@ -258,9 +264,11 @@ def td_target(rewards, next_q_max, dones, gamma: float):
     return rewards + gamma * (1.0 - dones)[..., None] * next_q_max
 
 
-def td_loss(q_taken, targets):
-    """Sum over agents of each agent's mean squared TD error, so each network gets exactly its own DQN
-    gradient; q_taken, targets: (batch, n_agents)."""
+def td_loss(q_taken, targets, kind: str = "squared", delta: float = 1.0):
+    """Sum over agents of each agent's mean squared (or Huber) TD error, so each network gets exactly its
+    own DQN gradient; q_taken, targets: (batch, n_agents)."""
+    if kind == "huber":
+        return F.huber_loss(q_taken, targets, reduction="none", delta=delta).mean(0).sum()
     return ((q_taken - targets) ** 2).mean(0).sum()
 
 
@@ -421,7 +429,7 @@ if __name__ == "__main__":
                 targets = td_target(rewards, next_q_max, batch["dones"][0], args.gamma)
             for k in range(args.train_iterations):
                 q_taken = q_network(batch["obs"][:, k]).gather(2, batch["actions"][:, k, :, None])[..., 0].T
-                loss = td_loss(q_taken, targets[k])  # ALGO LOGIC
+                loss = td_loss(q_taken, targets[k], args.td_loss, args.huber_delta)  # ALGO LOGIC
                 optimizer.zero_grad()
                 loss.backward()
                 optimizer.step()

@@ -16,10 +16,12 @@ import random
 import sys
 import time
 from dataclasses import asdict, dataclass
+from typing import Literal
 
 import numpy as np
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 import tyro
 from torch.utils.tensorboard import SummaryWriter
 
@@ -77,6 +79,10 @@ class Args:
     # Algorithm specific arguments
     learning_rate: float = 1e-4
     """Adam's learning rate [inferred; 1e-3 lets VDN/CA-VDN lose their converged policy, see README]"""
+    td_loss: Literal["squared", "huber"] = "squared"
+    """the TD loss: squared (the paper's text) or huber with --huber-delta (for the sensitivity study)"""
+    huber_delta: float = 1.0
+    """the Huber loss's delta: quadratic for |TD error| <= delta, linear beyond"""
     buffer_size: int = 50000
     """the replay memory's capacity in time steps"""
     gamma: float = 0.99
@@ -120,7 +126,7 @@ def check_args(args: Args, agents: list[str]) -> None:
     """Raise ValueError naming the first bad option."""
     positive = ("total_episodes", "malfunction_episode", "eval_every", "checkpoint_every", "print_every")
     positive += ("buffer_size", "hidden_dim", "target_network_frequency", "batch_size", "train_iterations")
-    for name in (*positive, "exploration_episodes", "learning_rate"):
+    for name in (*positive, "exploration_episodes", "learning_rate", "huber_delta"):
         if not getattr(args, name) > 0:
             raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     if args.malfunction_episode >= args.total_episodes:
@@ -271,9 +277,12 @@ def td_target(rewards, next_q_max, dones, gamma: float, graph, weight_q_values: 
     return team_reward(rewards, graph) + gamma * (1.0 - dones) * team_q(next_q_max, graph, weight_q_values)
 
 
-def td_loss(q_taken, targets, graph, weight_q_values: bool):
-    """Mean squared TD error of the team value; q_taken: (batch, n_agents) holds Q_j(s, a_j)."""
-    return ((team_q(q_taken, graph, weight_q_values) - targets) ** 2).mean()
+def td_loss(q_taken, targets, graph, weight_q_values: bool, kind: str = "squared", delta: float = 1.0):
+    """Mean squared (or Huber) TD error of the team value; q_taken: (batch, n_agents) holds Q_j(s, a_j)."""
+    q_tot = team_q(q_taken, graph, weight_q_values)
+    if kind == "huber":
+        return F.huber_loss(q_tot, targets, delta=delta)
+    return ((q_tot - targets) ** 2).mean()
 
 
 if __name__ == "__main__":
@@ -442,7 +451,7 @@ if __name__ == "__main__":
                 )
             for k in range(args.train_iterations):
                 q_taken = q_network(batch["obs"][:, k]).gather(2, batch["actions"][:, k, :, None])[..., 0].T
-                loss = td_loss(q_taken, targets[k], graphs[phase], args.weight_q_values)  # ALGO LOGIC
+                loss = td_loss(q_taken, targets[k], graphs[phase], args.weight_q_values, args.td_loss, args.huber_delta)  # fmt: skip
                 optimizer.zero_grad()
                 loss.backward()
                 optimizer.step()

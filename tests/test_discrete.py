@@ -102,6 +102,14 @@ def test_td_losses_by_hand():
     per_agent = torch.tensor([[0.0, 2.0, 3.0, 5.0], [0.0, 0.0, 0.0, 0.0]])
     # each agent's mean over the batch, summed: blue 1/2, red 0, orange 0, green (1 + 1)/2
     assert idqn.td_loss(q_taken, per_agent).item() == pytest.approx(0.5 + 0 + 0 + 1.0)
+    # Huber (delta 1): errors 3 and 1 -> 2.5 and 0.5; weighted Q: 9 and 2 -> 8.5 and 1.5; delta 4: 4.5, 0.5
+    assert vdn_ca.td_loss(q_taken, targets, after, False, "huber").item() == pytest.approx((2.5 + 0.5) / 2)
+    assert vdn_ca.td_loss(q_taken, targets, after, True, "huber").item() == pytest.approx((8.5 + 1.5) / 2)
+    assert vdn_ca.td_loss(q_taken, targets, after, False, "huber", 4.0).item() == pytest.approx(
+        (4.5 + 0.5) / 2
+    )
+    # IDQN per agent: blue error 1 in one sample -> 0.5 / 2; green errors 1, 1 -> (0.5 + 0.5) / 2
+    assert idqn.td_loss(q_taken, per_agent, "huber").item() == pytest.approx(0.25 + 0 + 0 + 0.5)
 
 
 def test_batched_network_is_one_independent_mlp_per_agent():
@@ -269,6 +277,7 @@ def test_resume_from_a_missing_or_corrupt_checkpoint_changes_nothing(tmp_path):
         (["--batch-size", "-1"], "--batch-size must be positive"),
         (["--exploration-episodes", "0"], "--exploration-episodes must be positive"),
         (["--learning-rate", "0"], "--learning-rate must be positive"),
+        (["--huber-delta", "0"], "--huber-delta must be positive"),
         (["--gamma", "1.5"], "--gamma must be in [0, 1]"),
         (["--layout", "*..*/.bq./*..*"], "unknown letter 'q'"),
         (["--resume"], "--resume needs --run-name"),
