@@ -51,6 +51,8 @@ AGENTS = ("blue", "red", "orange", "green")
 DEFAULT_LAYOUT = "*..*/.br./.og./*..*"
 IDLE, UP, DOWN, LEFT, RIGHT = 0, 1, 2, 3, 4
 ACTION_NAMES = ("idle", "up", "down", "left", "right")
+REVERSED = (IDLE, DOWN, UP, RIGHT, LEFT)  # what a "reversed" agent does for each chosen action
+GRID_MALFUNCTIONS = ("immobile", "random", "reversed")
 CONSUME_REWARD = 10.0
 # Layout letter -> agent name; possible_agents follow this order, so the default layout gives AGENTS.
 AGENT_LETTERS = {
@@ -162,6 +164,7 @@ class GridWorld(ParallelEnv):
         self.action_spaces = {a: spaces.Discrete(len(ACTION_NAMES)) for a in self.possible_agents}
         self.state_space = spaces.Box(0.0, 1.0, shape=(self.obs_dim,), dtype=np.float32)
         self._malfunctioning = -1
+        self.malfunction_mode = "immobile"
         self.np_random, _ = seeding.np_random(None)
         self._reset_core()
 
@@ -176,14 +179,22 @@ class GridWorld(ParallelEnv):
     def malfunctioning(self) -> str | None:
         return None if self._malfunctioning < 0 else self.possible_agents[self._malfunctioning]
 
-    def set_malfunction(self, agent: str | None) -> None:
-        """From now on (across resets) ``agent`` acts idle whatever it chooses; None clears the malfunction."""
+    def set_malfunction(self, agent: str | None, mode: str = "immobile") -> None:
+        """From now on (across resets) ``agent`` malfunctions; None clears it. Modes (GRID_MALFUNCTIONS):
+        immobile, it acts idle whatever it chooses (the paper's; it can be pushed); random, its action is
+        replaced by a uniformly random one (from the env's np_random); reversed, up/down and left/right swap.
+        """
+        if mode not in GRID_MALFUNCTIONS:
+            raise ValueError(
+                f"unknown malfunction mode {mode!r}; choose one of {', '.join(GRID_MALFUNCTIONS)}"
+            )
         if agent is None:
             self._malfunctioning = -1
         elif agent in self.possible_agents:
             self._malfunctioning = self.possible_agents.index(agent)
         else:
             raise ValueError(f"unknown agent {agent!r} (agents: {', '.join(self.possible_agents)})")
+        self.malfunction_mode = mode
 
     # ----- core (shared by both APIs) -----
     def _reset_core(self):
@@ -215,7 +226,9 @@ class GridWorld(ParallelEnv):
         if None in acts:
             raise ValueError(f"actions must be integers in 0..{len(ACTION_NAMES) - 1}, got {list(actions)}")
         if self._malfunctioning >= 0:
-            acts[self._malfunctioning] = IDLE
+            m, mode = self._malfunctioning, self.malfunction_mode
+            acts[m] = IDLE if mode == "immobile" else REVERSED[acts[m]] if mode == "reversed" else int(
+                self.np_random.integers(len(ACTION_NAMES)))  # fmt: skip
         pos, occupant, nxt = self._pos, self._occupant, self._next
 
         # Each mover proposes one claim (destination cell, mover, pushed agent or -1) using start-of-step cells.
@@ -440,7 +453,8 @@ def save_animation(frames: list[np.ndarray], path: str, fps: int = 4) -> None:
 # observation_factorization (identical to MaMuJoCo's per-agent observations; tests/test_ant_env.py).
 # mujoco and gymnasium_robotics are imported lazily so that the grid-world never pays for them.
 # ---------------------------------------------------------------------------------------------------------
-MALFUNCTION_MODES = ("zero", "lock")
+MALFUNCTION_MODES = ("zero", "lock", "weak", "noisy", "reversed")
+DEFAULT_STRENGTH = {"weak": 0.25, "noisy": 0.5}  # weak: torque factor in [0, 1]; noisy: noise std > 0
 # Rendering only: each agent's leg in its own colour (as in the paper's figure), a failed leg in grey.
 LEG_COLOURS = ((0.12, 0.47, 0.71, 1), (0.84, 0.15, 0.16, 1), (1.0, 0.5, 0.05, 1), (0.17, 0.63, 0.17, 1))
 FAILED_LEG_COLOUR = (0.3, 0.3, 0.3, 1)
@@ -566,7 +580,7 @@ class MaMuJoCoTeam:
     Reward: the body's own reward (Ant: reward_healthy + reward_forward + reward_ctrl, with reward_ctrl
     = -ctrl_cost <= 0); a step that ends upside down (torso up-axis world z = 1 - 2(qx^2 + qy^2) < 0,
     bodies with a free joint only) instead returns -upside_down_penalty and, by default, terminates.
-    Malfunction (set_malfunction): the failed agent's actuators get zero control in both modes (applied
+    Malfunction (set_malfunction): the failed agent's actuators get zero control in the zero and lock modes (applied
     to the global action, so the ctrl cost excludes them); "lock" also holds its joints at the angles
     they had at failure by narrowing model.jnt_range to that angle, kept across reset().
     """
@@ -658,6 +672,7 @@ class MaMuJoCoTeam:
         self._orig_jnt_limited = self.model.jnt_limited.copy()
         self.malfunctioning: str | None = None
         self.malfunction_mode = "zero"
+        self.malfunction_strength: float | None = None
         self.lock_angles: np.ndarray | None = None
         self._dead = None  # actuator ids with zero control
         self._lock_qpos = self._lock_dof = None
@@ -667,9 +682,19 @@ class MaMuJoCoTeam:
         self._paint_legs()
 
     # --- malfunction ----------------------------------------------------------------------------------
-    def set_malfunction(self, agent: str | None, mode: str = "zero", lock_angles=None) -> None:
-        """Fail `agent`'s leg ("zero": limp, zero torque; "lock": joints held at their current angles, or
-        at `lock_angles` to restore a checkpointed failure). None clears it and restores the model."""
+    def set_malfunction(self, agent: str | None, mode: str = "zero", lock_angles=None, strength=None) -> None:
+        """Fail `agent`'s leg. zero: limp, zero torque; lock: zero torque and the joints held at their current
+        angles (or at `lock_angles`, to restore a checkpointed failure); weak: its torques scaled by
+        `strength` in [0, 1] (default 0.25); noisy: Gaussian noise of std `strength` (default 0.5) added to
+        its torques, clipped to [-1, 1] (from the env's np_random, seeded by reset); reversed: its torques'
+        signs flipped (an adversarial leg). None clears it and restores the model."""
+        if mode in DEFAULT_STRENGTH:
+            strength = DEFAULT_STRENGTH[mode] if strength is None else strength
+            ok = _is_finite_number(strength) and (0 <= strength <= 1 if mode == "weak" else strength > 0)
+            if not ok:
+                need = "a factor in [0, 1]" if mode == "weak" else "a noise std > 0"
+                raise ValueError(f"malfunction mode {mode!r} needs {need}, got {strength!r}")
+        self.malfunction_strength = strength if mode in DEFAULT_STRENGTH else None
         if agent is not None and agent not in self.agents:
             raise ValueError(
                 f"unknown agent {agent!r} for the malfunction; agents are {', '.join(self.agents)}"
@@ -751,7 +776,16 @@ class MaMuJoCoTeam:
         action = self.data.ctrl if self._ant else self._global_action
         action[self._act_dst] = a.reshape(-1)[self._act_src]
         if self._dead is not None:
-            action[self._dead] = 0.0
+            mode, dead = self.malfunction_mode, self._dead
+            if mode in ("zero", "lock"):
+                action[dead] = 0.0
+            elif mode == "weak":
+                action[dead] *= self.malfunction_strength
+            elif mode == "noisy":
+                noise = self._base.np_random.normal(0.0, self.malfunction_strength, len(dead))
+                action[dead] = np.clip(action[dead] + noise, -1.0, 1.0)
+            else:  # reversed
+                action[dead] = -action[dead]
 
         if self._ant:
             reward, terminated, info = self._ant_step(action)  # sets info["upside_down"] too

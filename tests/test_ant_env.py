@@ -305,3 +305,51 @@ def test_video(tmp_path):
     for name in ("ant.mp4", "ant.gif"):
         assert len(iio.imread(tmp_path / name)) == 4
     team.close()
+
+
+@pytest.mark.parametrize(
+    "mode,strength,expected", [("weak", 0.5, 0.5), ("weak", None, 0.25), ("reversed", None, -1.0)]
+)
+def test_weak_and_reversed_legs_scale_their_torques(mode, strength, expected):
+    team = make_ant()
+    team.reset(seed=0)
+    actions = 0.1 * np.arange(1, 9).reshape(4, 2)
+    team.set_malfunction("agent_1", mode, strength=strength)
+    _, _, _, _, info = team.step(actions)
+    ids = team.actuators["agent_1"]
+    np.testing.assert_allclose(team.data.ctrl[ids], expected * actions[1])
+    others = [i for i, a in enumerate(team.agents) if a != "agent_1"]
+    np.testing.assert_array_equal(team.data.ctrl[team.actuators["agent_0"]], actions[0])
+    assert others == [0, 2, 3] and info["reward_ctrl"] == pytest.approx(-0.5 * np.sum(team.data.ctrl**2))
+
+
+def test_noisy_leg_adds_seeded_gaussian_noise():
+    team = make_ant()
+    runs = []
+    for seed in (5, 5, 6):
+        team.reset(seed=seed)
+        team.set_malfunction("agent_1", "noisy", strength=0.2)
+        ctrl = []
+        for _ in range(200):
+            team.step(np.zeros((4, 2)))
+            ctrl.append(team.data.ctrl[team.actuators["agent_1"]].copy())
+            if team._done:
+                team.reset(seed=seed)
+        runs.append(np.array(ctrl))
+    np.testing.assert_array_equal(runs[0], runs[1])
+    assert not np.array_equal(runs[0], runs[2])
+    assert 0.15 < runs[0].std() < 0.25 and abs(runs[0].mean()) < 0.05 and np.abs(runs[0]).max() <= 1
+
+
+@pytest.mark.parametrize(
+    "mode,strength,message",
+    [
+        ("weak", 1.5, r"a factor in \[0, 1\]"),
+        ("noisy", 0.0, "noise std > 0"),
+        ("noisy", float("nan"), "noise std > 0"),
+        ("shaky", None, "unknown"),
+    ],
+)
+def test_bad_malfunction_strengths(mode, strength, message):
+    with pytest.raises(ValueError, match=message):
+        make_ant().set_malfunction("agent_1", mode, strength=strength)

@@ -346,3 +346,28 @@ def test_render_rgb_array(tmp_path):
         save_animation([first], str(tmp_path / "a.avi"))
     with pytest.raises(ValueError, match="no frames"):
         save_animation([], str(tmp_path / "b.gif"))
+
+
+def test_reversed_and_random_malfunctions():
+    env = GridWorld()
+    env.reset(seed=1)
+    env.set_malfunction(
+        "green", "reversed"
+    )  # green (2, 2): right becomes left, into orange? no: (2, 1) is orange
+    env.step({"blue": IDLE, "red": IDLE, "orange": IDLE, "green": DOWN})  # down becomes up, into red: a push
+    assert positions(env)["green"] == (2, 2) and positions(env)["red"] == (0, 2)  # green pushed red up
+    env.reset(seed=1)
+    env.step({"blue": IDLE, "red": IDLE, "orange": IDLE, "green": UP})  # up becomes down: a free cell
+    assert positions(env)["green"] == (3, 2)
+    moves = []
+    for seed in (3, 3, 4):  # random: the env's np_random, so one seed gives one sequence
+        env.set_malfunction("green", "random")
+        env.reset(seed=seed)
+        trail = []
+        for _ in range(10):
+            env.step({"blue": IDLE, "red": IDLE, "orange": IDLE, "green": IDLE})
+            trail.append(positions(env)["green"])
+        moves.append(trail)
+    assert moves[0] == moves[1] and moves[0] != moves[2] and len(set(moves[0])) > 1
+    with pytest.raises(ValueError, match="unknown malfunction mode 'melted'"):
+        env.set_malfunction("green", "melted")
