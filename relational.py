@@ -188,33 +188,51 @@ def _load_json(path: str, agents: tuple[str, ...]) -> tuple[np.ndarray, np.ndarr
     return before, _json_side(spec.get("after", spec["before"]), agents, order, path)
 
 
+def graph_sequence(spec: str, agents: Sequence[str], failures: Sequence[str]) -> list[RelationalGraph]:
+    """The graphs of a run with several malfunctions, one after another: [healthy, after failures[0],
+    after failures[0] and [1], ...]. The presets that depend on the failed agent compose over the set
+    (drop_malfunctioning drops the others' edges into every failed agent; help_malfunctioning adds edges
+    into each); green_priority, vdn and custom graphs switch once, to their after-graph."""
+    if len(set(failures)) != len(failures):
+        raise ValueError(f"an agent can fail only once, got {list(failures)}")
+    graphs = [graph_pair(spec, agents, failures[:1] or None)[0]]
+    for k in range(1, len(failures) + 1):
+        graphs.append(graph_pair(spec, agents, failures[:k])[1])
+    return graphs
+
+
 def graph_pair(
-    spec: str, agents: Sequence[str], malfunctioning: str | None = None
+    spec: str, agents: Sequence[str], malfunctioning: str | Sequence[str] | None = None
 ) -> tuple[RelationalGraph, RelationalGraph]:
-    """(graph before the malfunction, graph after it) for a preset name, custom string or .json path."""
+    """(graph before the malfunction, graph after it) for a preset name, custom string or .json path;
+    `malfunctioning` is the failed agent, or a sequence of them (the graph after all have failed)."""
     agents = tuple(agents)
     n = len(agents)
-    if malfunctioning is not None and malfunctioning not in agents:
-        raise ValueError(f"unknown malfunctioning agent {malfunctioning!r} (agents: {', '.join(agents)})")
+    failed = [malfunctioning] if isinstance(malfunctioning, str) else list(malfunctioning or [])
+    for agent in failed:
+        if agent not in agents:
+            raise ValueError(f"unknown malfunctioning agent {agent!r} (agents: {', '.join(agents)})")
+    malfunctioning = failed[0] if failed else None
     eye = np.eye(n)
     if spec in ("vdn", "none"):
         before, after = eye, eye
     elif spec in ("green_priority", "help_malfunctioning"):
-        target = "green" if spec == "green_priority" else malfunctioning
-        if target not in agents:
+        targets = ["green"] if spec == "green_priority" else failed
+        if not targets or targets[0] not in agents:
             raise ValueError(
-                f"preset {spec!r} needs {'an agent named green' if target else 'a malfunctioning agent'}"
+                f"preset {spec!r} needs {'an agent named green' if spec == 'green_priority' else 'a malfunctioning agent'}"
             )
         after = eye.copy()
-        after[:, agents.index(target)] = 1.0
+        for target in targets:
+            after[:, agents.index(target)] = 1.0
         before = eye
     elif spec == "drop_malfunctioning":
-        if malfunctioning is None:
+        if not failed:
             raise ValueError("preset 'drop_malfunctioning' needs a malfunctioning agent")
-        m = agents.index(malfunctioning)
         before = np.full((n, n), 1.0 / n)
         after = before.copy()
-        after[[i for i in range(n) if i != m], m] = 0.0
+        for m in (agents.index(a) for a in failed):
+            after[[i for i in range(n) if i != m], m] = 0.0
     elif spec.endswith(".json") or os.path.isfile(spec):
         before, after = _load_json(spec, agents)
     elif ">" in spec or "|" in spec or all(t.strip() in ("self", "all") for t in spec.split(",")):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from relational import PRESETS, RelationalGraph, graph_pair, team_reward, team_value
+from relational import PRESETS, RelationalGraph, graph_pair, graph_sequence, team_reward, team_value
 
 GRID = ("blue", "red", "orange", "green")
 ANT = ("agent_0", "agent_1", "agent_2", "agent_3")
@@ -156,3 +156,21 @@ def test_bad_graphs_and_files(tmp_path):
             graph_pair(str(path), GRID)
     with pytest.raises(ValueError, match="cannot read"):
         graph_pair(str(tmp_path / "missing.json"), GRID)
+
+
+def test_presets_compose_over_several_failed_agents():
+    ant = ("agent_0", "agent_1", "agent_2", "agent_3")
+    healthy, one, two = graph_sequence("drop_malfunctioning", ant, ["agent_1", "agent_3"])
+    np.testing.assert_allclose(healthy.coefficients, [1, 1, 1, 1])
+    np.testing.assert_allclose(one.coefficients, [1, 0.25, 1, 1])
+    np.testing.assert_allclose(two.coefficients, [1, 0.25, 1, 0.25])  # both failed legs dropped
+    assert graph_pair("drop_malfunctioning", ant, ["agent_1", "agent_3"])[1] == two
+    _, help_one, help_two = graph_sequence("help_malfunctioning", GRID, ["green", "blue"])
+    np.testing.assert_allclose(help_one.coefficients, [1, 1, 1, 4])
+    np.testing.assert_allclose(help_two.coefficients, [4, 1, 1, 4])  # GRID is blue, red, orange, green
+    g0, g1, g2 = graph_sequence("green_priority", GRID, ["green", "blue"])  # switches once, to its after
+    assert g1 == g2 and g0 != g1
+    with pytest.raises(ValueError, match="an agent can fail only once"):
+        graph_sequence("vdn", GRID, ["green", "green"])
+    with pytest.raises(ValueError, match="unknown malfunctioning agent 'pink'"):
+        graph_sequence("vdn", GRID, ["green", "pink"])
