@@ -734,7 +734,8 @@ def runs_rows(groups: dict, opts: dict) -> tuple[list[str], list[list]]:
 
 
 # ---------------------------------------------------------------- figures
-AGENT_COLORS = {"blue": "#1632f5", "red": "#f0445a", "orange": "#ff7f0e", "green": "#8fe39b"}
+# The grid-world's own colours (envs.AGENT_COLOURS), so the curves match the layout picture
+AGENT_COLORS = {"blue": "#1f77b4", "red": "#d62728", "orange": "#ff7f0e", "green": "#2ca02c"}
 METHOD_COLORS = {"IQF": "tab:blue", "MQF": "tab:purple", "CA-MQF": "tab:green", "MADDPG": "tab:red"}
 
 
