@@ -104,6 +104,10 @@ class Args:
     """bootstrap through the time limit (the observation has no clock, so a timeout is not a terminal state)"""
 
 
+SCRIPT = os.path.basename(__file__)
+CHECKPOINT_FORMAT = 2  # 2: with the script's name and this number; a checkpoint of another one is refused
+
+
 def linear_schedule(start_e: float, end_e: float, duration: int, t: int) -> float:
     return start_e + (end_e - start_e) * min(max(t, 0) / duration, 1.0)
 
@@ -298,10 +302,17 @@ if __name__ == "__main__":
         if not os.path.isfile(checkpoint_path):
             fail(f"--resume: no checkpoint at {checkpoint_path}")
         try:
-            checkpoint = torch.load(checkpoint_path, map_location=device, weights_only=True)
-            cli_args, args = args, Args(**{**checkpoint["args"], "resume": True})
+            checkpoint = torch.load(
+                checkpoint_path, map_location=device, weights_only=True
+            )  # never runs code
+            if not isinstance(checkpoint, dict):
+                raise TypeError(type(checkpoint).__name__)
         except Exception as e:
             fail(f"--resume: {checkpoint_path} is unreadable or not a checkpoint ({type(e).__name__})")
+        if checkpoint.get("script") != SCRIPT or checkpoint.get("format") != CHECKPOINT_FORMAT:
+            fail(f"--resume: {checkpoint_path} is a checkpoint of {checkpoint.get('script', 'an unknown script')} "
+                 f"format {checkpoint.get('format', 1)}, not of {SCRIPT} format {CHECKPOINT_FORMAT}")  # fmt: skip
+        cli_args, args = args, Args(**{**checkpoint["args"], "resume": True})
         env, eval_env = make_env(args), make_env(args)
         given = [k for k, v in asdict(cli_args).items() if v != getattr(Args(), k)]  # options set on the CLI
         ignored = [k.replace("_", "-") for k in given if getattr(args, k) != getattr(cli_args, k)]
@@ -366,7 +377,7 @@ if __name__ == "__main__":
         os.makedirs(run_dir, exist_ok=True)
         config = asdict(args) | {"method": method, "env_id": "gridworld", "agents": agents}
         with open(os.path.join(run_dir, "config.json"), "w") as f:
-            json.dump(config | {"script": os.path.basename(__file__)} | algo_config, f, indent=2)
+            json.dump(config | {"script": SCRIPT} | algo_config, f, indent=2)
         open(eval_path, "w").close()
 
     if args.track:
@@ -500,6 +511,8 @@ if __name__ == "__main__":
             )
         if episode % args.checkpoint_every == 0 and episode < args.total_episodes:
             checkpoint = {
+                "script": SCRIPT,
+                "format": CHECKPOINT_FORMAT,
                 "args": asdict(args),
                 "q_network": q_network.state_dict(),
                 "target_network": target_network.state_dict(),

@@ -167,6 +167,7 @@ RESUMABLE_CHANGES |= {"save_model", "capture_video", "checkpoint_every", "total_
 BRANCH_CHANGES = {"algo", "relational_graph", "malfunction_mode", "malfunction_agent", "branch_from"}
 BRANCH_CHANGES |= {"malfunction_checkpoint", "replay_action", "run_name", "exp_name"}
 SCRIPT = os.path.basename(__file__)
+CHECKPOINT_FORMAT = 2  # 2: weights-only (the replay as tensors); a checkpoint of another format is refused
 
 
 def check_args(args: Args) -> None:
@@ -246,15 +247,17 @@ class ReplayMemory:
         return {k: torch.from_numpy(v).to(device) for k, v in parts.items()}
 
     def state_dict(self) -> dict:
+        """Tensors (copies), so a checkpoint loads with torch.load(weights_only=True)."""
         n = self.size
         arrays = {k: getattr(self, k)[..., :n, :] for k in ("obs", "next_obs", "actions")}
-        return arrays | {"rewards": self.rewards[:n], "terminated": self.terminated[:n], "pos": self.pos}
+        arrays |= {"rewards": self.rewards[:n], "terminated": self.terminated[:n]}
+        return {k: torch.tensor(v) for k, v in arrays.items()} | {"pos": self.pos}
 
     def load_state_dict(self, state: dict) -> None:
         n = len(state["rewards"])
         for k in ("obs", "next_obs", "actions"):
-            getattr(self, k)[:, :n] = state[k]
-        self.rewards[:n], self.terminated[:n] = state["rewards"], state["terminated"]
+            getattr(self, k)[:, :n] = np.asarray(state[k])
+        self.rewards[:n], self.terminated[:n] = np.asarray(state["rewards"]), np.asarray(state["terminated"])
         self.size, self.pos = n, state["pos"]
 
 
@@ -290,12 +293,21 @@ def save_checkpoint(path: str, state: dict) -> None:
 
 
 def load_checkpoint(path: str) -> dict:
+    """A checkpoint of this script and format; weights_only=True: loading never runs code from the file."""
     if not os.path.isfile(path):
         raise ValueError(f"no checkpoint to resume from at {path}")
     try:
-        return torch.load(path, map_location="cpu", weights_only=False)
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
-        raise ValueError(f"corrupt checkpoint {path} ({type(e).__name__}); nothing was modified") from None
+        reason = f"{type(e).__name__}; only weights-only files are read"
+        raise ValueError(f"corrupt checkpoint {path} ({reason}); nothing was modified") from None
+    if not isinstance(ckpt, dict) or ckpt.get("script") != SCRIPT:
+        script = ckpt.get("script", "unknown") if isinstance(ckpt, dict) else "unknown"
+        raise ValueError(f"{path} was not written by {SCRIPT} (script: {script})")
+    if ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path} has checkpoint format {ckpt.get('format', 1)}, this {SCRIPT} reads format "
+                         f"{CHECKPOINT_FORMAT}; continue it with the version that wrote it")  # fmt: skip
+    return ckpt
 
 
 def differing_options(saved: dict, args: Args, allowed: set) -> str:
@@ -306,8 +318,6 @@ def differing_options(saved: dict, args: Args, allowed: set) -> str:
 
 def check_branch(ckpt: dict, path: str, args: Args) -> None:
     """A branch starts from this script's pre-malfunction checkpoint with the same training options."""
-    if ckpt.get("script") != SCRIPT:
-        raise ValueError(f"{path} was not written by {SCRIPT} (script: {ckpt.get('script', 'unknown')})")
     if "joint_angles" not in ckpt:
         when = "after the malfunction" if ckpt.get("malfunction", True) else "before the malfunction"
         raise ValueError(f"{path} is a checkpoint of episode {ckpt['episode']}, {when}; branch from a "
@@ -617,7 +627,7 @@ if __name__ == "__main__":
         }
         rng_states["cuda"] = torch.cuda.get_rng_state_all() if device.type == "cuda" else None
         return {
-            "nets": {k: v.state_dict() for k, v in nets.items()}, "script": SCRIPT, "args": vars(args),
+            "nets": {k: v.state_dict() for k, v in nets.items()}, "script": SCRIPT, "format": CHECKPOINT_FORMAT, "args": vars(args),
             "optimizers": {k: v.state_dict() for k, v in optimizers.items()}, "malfunction": malfunction,
             "memory": memory.state_dict(), "rng": rng_states, "global_step": global_step, "episode": episode,
             "n_updates": n_updates, "eval_lines": eval_lines, "window": window, "tests": tests,
@@ -692,14 +702,17 @@ if __name__ == "__main__":
             window = []
         if episode == args.malfunction_episode:
             if args.malfunction_checkpoint:  # the point where MQF and CA-MQF (or two leg modes) part ways
-                joint_angles = {a: env.joint_angles(a) for a in env.agents}
+                joint_angles = {
+                    a: None if (v := env.joint_angles(a)) is None else v.tolist() for a in env.agents
+                }
                 save_checkpoint(
                     os.path.join(run_dir, "malfunction.pt"), training_state() | {"joint_angles": joint_angles}
                 )
             apply_malfunction()
             malfunction, mixing = True, mixing_weights(True)  # ALGO LOGIC: the relational graph switches
         if args.checkpoint_every and episode % args.checkpoint_every == 0 and episode < args.total_episodes:
-            save_checkpoint(ckpt_path, training_state() | {"lock_angles": env.lock_angles})
+            lock = None if env.lock_angles is None else env.lock_angles.tolist()
+            save_checkpoint(ckpt_path, training_state() | {"lock_angles": lock})
         if episode % args.log_every == 0 or episode == args.total_episodes:
             elapsed = max(time.time() - start_time, 1e-9)
             sps, eps = (global_step - start_step) / elapsed, (episode - start_episode) / elapsed

@@ -126,6 +126,8 @@ class Args:
 
 
 METHOD = "MADDPG"
+SCRIPT = os.path.basename(__file__)
+CHECKPOINT_FORMAT = 2  # 2: weights-only (the replay as tensors); a checkpoint of another format is refused
 CRITIC_INPUTS = ("observations", "state")
 POSITIVE = ("hidden_size", "batch_size", "train_frequency", "total_episodes")
 POSITIVE += ("eval_every", "eval_episodes", "test_episodes", "log_every", "torch_threads")
@@ -226,17 +228,19 @@ class ReplayMemory:
         return {k: torch.from_numpy(v).to(device) for k, v in parts.items()}
 
     def state_dict(self) -> dict:
+        """Tensors (copies), so a checkpoint loads with torch.load(weights_only=True)."""
         n = self.size
         arrays = {
             k: getattr(self, k)[..., :n, :] for k in ("obs", "next_obs", "actions", "state", "next_state")
         }
-        return arrays | {"rewards": self.rewards[:n], "terminated": self.terminated[:n], "pos": self.pos}
+        arrays |= {"rewards": self.rewards[:n], "terminated": self.terminated[:n]}
+        return {k: torch.tensor(v) for k, v in arrays.items()} | {"pos": self.pos}
 
     def load_state_dict(self, state: dict) -> None:
         n = len(state["rewards"])
         for k in ("obs", "next_obs", "actions", "state", "next_state"):
-            getattr(self, k)[..., :n, :] = state[k]
-        self.rewards[:n], self.terminated[:n] = state["rewards"], state["terminated"]
+            getattr(self, k)[..., :n, :] = np.asarray(state[k])
+        self.rewards[:n], self.terminated[:n] = np.asarray(state["rewards"]), np.asarray(state["terminated"])
         self.size, self.pos = n, state["pos"]
 
 
@@ -272,12 +276,21 @@ def save_checkpoint(path: str, state: dict) -> None:
 
 
 def load_checkpoint(path: str) -> dict:
+    """A checkpoint of this script and format; weights_only=True: loading never runs code from the file."""
     if not os.path.isfile(path):
         raise ValueError(f"no checkpoint to resume from at {path}")
     try:
-        return torch.load(path, map_location="cpu", weights_only=False)
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
-        raise ValueError(f"corrupt checkpoint {path} ({type(e).__name__}); nothing was modified") from None
+        reason = f"{type(e).__name__}; only weights-only files are read"
+        raise ValueError(f"corrupt checkpoint {path} ({reason}); nothing was modified") from None
+    if not isinstance(ckpt, dict) or ckpt.get("script") != SCRIPT:
+        script = ckpt.get("script", "unknown") if isinstance(ckpt, dict) else "unknown"
+        raise ValueError(f"{path} was not written by {SCRIPT} (script: {script})")
+    if ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path} has checkpoint format {ckpt.get('format', 1)}, this {SCRIPT} reads format "
+                         f"{CHECKPOINT_FORMAT}; continue it with the version that wrote it")  # fmt: skip
+    return ckpt
 
 
 # ALGO LOGIC: the stacked actors and critics, and the MADDPG targets and losses.
@@ -585,8 +598,9 @@ if __name__ == "__main__":
             save_checkpoint(ckpt_path, {
                 "nets": {k: v.state_dict() for k, v in nets.items()},
                 "optimizers": {k: v.state_dict() for k, v in optimizers.items()},
-                "args": vars(args), "memory": memory.state_dict(), "rng": rng_states, "lock_angles": env.lock_angles,
-                "script": os.path.basename(__file__), "malfunction": malfunction,
+                "args": vars(args), "memory": memory.state_dict(), "rng": rng_states, "malfunction": malfunction,
+                "lock_angles": None if env.lock_angles is None else env.lock_angles.tolist(),
+                "script": SCRIPT, "format": CHECKPOINT_FORMAT,
                 "global_step": global_step, "episode": episode, "n_updates": n_updates, "eval_lines": eval_lines,
                 "window": window, "tests": tests, "wall_time_s": prior_wall + time.time() - start_time,
             })  # fmt: skip

@@ -475,7 +475,7 @@ def test_inspect_q_reads_a_checkpoint_and_recomputes_its_q(ca_run, run_main, tmp
     basis = Basis("polynomial", 2, 2)
     qf = StackedQFunctionals(4, memory["obs"].shape[-1], basis.n_features, ckpt["args"]["hidden_size"])
     qf.load_state_dict(ckpt["nets"]["qf"])
-    obs, actions = torch.from_numpy(memory["obs"][:, newest]), torch.from_numpy(memory["actions"][:, newest])
+    obs, actions = memory["obs"][:, newest], memory["actions"][:, newest]  # tensors: a weights-only file
     with torch.no_grad():
         expected = (qf(obs) * basis(actions)).sum(-1).mean(1)
     assert r["q_taken"] == pytest.approx(expected.tolist(), rel=1e-5)

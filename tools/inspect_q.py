@@ -44,8 +44,10 @@ def inspect(args: Args) -> dict:
     run, memory = ckpt["args"], ckpt["memory"]
     n_agents, size, obs_dim = memory["obs"].shape
     act_dim = memory["actions"].shape[-1]
-    idx = (memory["pos"] - 1 - np.arange(min(args.last, size))) % size  # newest first; the memory is a ring
-    obs, actions = torch.from_numpy(memory["obs"][:, idx]), torch.from_numpy(memory["actions"][:, idx])
+    idx = torch.as_tensor(
+        (memory["pos"] - 1 - np.arange(min(args.last, size))) % size
+    )  # newest first: a ring
+    obs, actions = memory["obs"][:, idx], memory["actions"][:, idx]
     basis = Basis(run["basis"], act_dim, run["rank"])
     nets = {}
     for k in ("qf", "target"):
