@@ -7,11 +7,14 @@ Each agent is its own DQN learning from its own reward r_i; the four networks ar
     python idqn.py --save-model --run-name idqn && python idqn.py --replay-model runs/idqn/model.pt --gif idqn.gif
 """
 
+import atexit
 import json
 import math
 import os
 import random
+import signal
 import sys
+import threading
 import time
 from dataclasses import asdict, dataclass
 from typing import Literal
@@ -143,6 +146,43 @@ def check_args(args: Args, agents: list[str]) -> None:
 def fail(message: str) -> None:
     print(f"error: {' '.join(message.split())[:300]}", file=sys.stderr)  # one line, even for long exceptions
     sys.exit(2)
+
+
+STOP = threading.Event()  # set by SIGTERM or Ctrl-C: checkpoint at the end of the episode, then exit
+
+
+def request_stop(signum, frame) -> None:
+    STOP.set()
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # a second Ctrl-C stops at once
+
+
+def take_lock(run_dir: str) -> None:
+    """One writer per run folder: runs/<run>/lock holds its pid; a live holder is refused, the lock of a
+    process that is gone is taken over, and it is removed at exit."""
+    path = os.path.join(run_dir, "lock")
+    os.makedirs(run_dir, exist_ok=True)
+    while True:
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+            break
+        except FileExistsError:
+            with open(path) as f:
+                holder = f.read().strip()
+            try:
+                os.kill(int(holder), 0)  # signal 0 only asks whether the process exists
+                alive = int(holder) != os.getpid()
+            except (ValueError, ProcessLookupError):
+                alive = False
+            except PermissionError:  # it exists, under another user
+                alive = True
+            if alive:
+                raise ValueError(f"{run_dir} is in use by process {holder} (its lock: {path})") from None
+            os.remove(path)
+    os.write(fd, str(os.getpid()).encode())
+    os.close(fd)
+    atexit.register(
+        lambda: os.path.exists(path) and open(path).read() == str(os.getpid()) and os.remove(path)
+    )
 
 
 class BatchedQNetwork(nn.Module):
@@ -325,6 +365,13 @@ if __name__ == "__main__":
     # ALGO LOGIC: no relational graph; each agent has its own reward
     method = "IDQN"
     algo_config = {}
+
+    try:
+        take_lock(run_dir)
+    except ValueError as e:
+        fail(str(e))
+    for sig in (signal.SIGTERM, signal.SIGINT):  # stop cleanly: checkpoint at the episode's end, then exit
+        signal.signal(sig, request_stop)
 
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -509,7 +556,8 @@ if __name__ == "__main__":
                 f" | greedy team return {last_team_return:+.0f} | ETA {(args.total_episodes - episode) / rate:.0f} s",
                 flush=True,
             )
-        if episode % args.checkpoint_every == 0 and episode < args.total_episodes:
+        stopping = STOP.is_set() and episode < args.total_episodes
+        if stopping or (episode % args.checkpoint_every == 0 and episode < args.total_episodes):
             checkpoint = {
                 "script": SCRIPT,
                 "format": CHECKPOINT_FORMAT,
@@ -533,6 +581,11 @@ if __name__ == "__main__":
             }
             torch.save(checkpoint, checkpoint_path + ".tmp")
             os.replace(checkpoint_path + ".tmp", checkpoint_path)
+        if stopping:
+            writer.close()
+            print(f"stopped at episode {episode}; checkpoint written, continue with --resume --run-name {run_name}",
+                  flush=True)  # fmt: skip
+            sys.exit(130)
         time_split["eval_and_logging"] += time.perf_counter() - t1
 
     if args.save_model:

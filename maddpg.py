@@ -11,11 +11,14 @@ Nothing is told about the malfunction: the agents must adapt from the reward alo
     python maddpg.py --total-episodes 4000 --malfunction-episode 2000 --test-episodes 500
 """
 
+import atexit
 import json
 import math
 import os
 import random
+import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from typing import Literal
@@ -275,6 +278,43 @@ def save_checkpoint(path: str, state: dict) -> None:
     os.replace(path + ".tmp", path)  # atomic: an interrupted save leaves the previous checkpoint intact
 
 
+STOP = threading.Event()  # set by SIGTERM or Ctrl-C: checkpoint at the end of the episode, then exit
+
+
+def request_stop(signum, frame) -> None:
+    STOP.set()
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # a second Ctrl-C stops at once
+
+
+def take_lock(run_dir: str) -> None:
+    """One writer per run folder: runs/<run>/lock holds its pid; a live holder is refused, the lock of a
+    process that is gone is taken over, and it is removed at exit."""
+    path = os.path.join(run_dir, "lock")
+    os.makedirs(run_dir, exist_ok=True)
+    while True:
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+            break
+        except FileExistsError:
+            with open(path) as f:
+                holder = f.read().strip()
+            try:
+                os.kill(int(holder), 0)  # signal 0 only asks whether the process exists
+                alive = int(holder) != os.getpid()
+            except (ValueError, ProcessLookupError):
+                alive = False
+            except PermissionError:  # it exists, under another user
+                alive = True
+            if alive:
+                raise ValueError(f"{run_dir} is in use by process {holder} (its lock: {path})") from None
+            os.remove(path)
+    os.write(fd, str(os.getpid()).encode())
+    os.close(fd)
+    atexit.register(
+        lambda: os.path.exists(path) and open(path).read() == str(os.getpid()) and os.remove(path)
+    )
+
+
 def load_checkpoint(path: str) -> dict:
     """A checkpoint of this script and format; weights_only=True: loading never runs code from the file."""
     if not os.path.isfile(path):
@@ -389,9 +429,12 @@ if __name__ == "__main__":
                 )
         elif any(os.path.exists(os.path.join(run_dir, f)) for f in ("checkpoint.pt", "summary.json")):
             raise ValueError(f"{run_dir} already holds a run; use --resume or another --run-name")
+        take_lock(run_dir)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
+    for sig in (signal.SIGTERM, signal.SIGINT):  # stop cleanly: checkpoint at the episode's end, then exit
+        signal.signal(sig, request_stop)
 
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -588,7 +631,10 @@ if __name__ == "__main__":
         if episode == args.malfunction_episode:
             apply_malfunction()
             malfunction = True
-        if args.checkpoint_every and episode % args.checkpoint_every == 0 and episode < args.total_episodes:
+        stopping = STOP.is_set() and episode < args.total_episodes
+        if stopping or (
+            args.checkpoint_every and episode % args.checkpoint_every == 0 and episode < args.total_episodes
+        ):
             rng_states = {
                 "python": random.getstate(),
                 "numpy": rng.bit_generator.state,
@@ -604,6 +650,11 @@ if __name__ == "__main__":
                 "global_step": global_step, "episode": episode, "n_updates": n_updates, "eval_lines": eval_lines,
                 "window": window, "tests": tests, "wall_time_s": prior_wall + time.time() - start_time,
             })  # fmt: skip
+        if stopping:
+            writer.close()
+            print(f"stopped at episode {episode}; checkpoint written, continue with --resume --run-name {run_name}",
+                  flush=True)  # fmt: skip
+            sys.exit(130)
         if episode % args.log_every == 0 or episode == args.total_episodes:
             elapsed = max(time.time() - start_time, 1e-9)
             sps, eps = (global_step - start_step) / elapsed, (episode - start_episode) / elapsed

@@ -1,9 +1,15 @@
 """What the scripts load: never code (weights-only checkpoints), only their own script's and format's."""
 
 import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
+
+ROOT = Path(__file__).resolve().parents[1]
 
 SCRIPTS = ("idqn.py", "vdn_ca.py", "iqf_mqf_ca.py", "maddpg.py")
 
@@ -47,3 +53,82 @@ def test_a_checkpoint_of_another_script_or_format_is_refused(run_main, tmp_path,
     assert (run_dir / "checkpoint.pt").read_bytes() == before and sorted(os.listdir(run_dir)) == [
         "checkpoint.pt"
     ]
+
+
+# --- one writer per run folder ----------------------------------------------------------------------------
+GRID_TINY = [
+    "--total-episodes",
+    "60",
+    "--malfunction-episode",
+    "30",
+    "--eval-every",
+    "10",
+    "--print-every",
+    "20",
+]
+GRID_TINY += ["--checkpoint-every", "20", "--batch-size", "16", "--buffer-size", "500"]
+
+
+def test_a_run_folder_in_use_is_refused_and_a_dead_holders_lock_taken_over(run_main, tmp_path):
+    run_dir = tmp_path / "runs" / "x"
+    run_dir.mkdir(parents=True)
+    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        (run_dir / "lock").write_text(str(holder.pid))
+        code, err = run_main("vdn_ca.py", tmp_path, "--run-name", "x", *GRID_TINY)
+        assert code == 2 and f"in use by process {holder.pid}" in err.strip().splitlines()[-1]
+        assert sorted(os.listdir(run_dir)) == ["lock"]
+    finally:
+        holder.kill()
+        holder.wait()
+    # the holder is gone now: its lock is taken over, the run completes and removes the lock
+    proc = subprocess.run([sys.executable, str(ROOT / "vdn_ca.py"), "--run-name", "x", *GRID_TINY], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert (run_dir / "summary.json").exists() and not (run_dir / "lock").exists()
+
+
+# --- SIGTERM (a preempted job) and Ctrl-C write a checkpoint before exiting -----------------------------------
+def terminate_after(cmd, cwd, marker: str, sig=signal.SIGTERM):
+    """Start cmd, send sig once its output shows marker, return (exit code, output)."""
+    proc = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines = []
+    for line in proc.stdout:
+        lines.append(line)
+        if marker in line:
+            proc.send_signal(sig)
+            break
+    lines += proc.stdout.readlines()
+    return proc.wait(timeout=300), "".join(lines)
+
+
+@pytest.mark.parametrize(
+    "script,options,marker",
+    [
+        ("vdn_ca.py", [*GRID_TINY, "--total-episodes", "200", "--checkpoint-every", "100"], "episode 20/"),
+        ("iqf_mqf_ca.py", ["--total-episodes", "14", "--malfunction-episode", "5", "--eval-every", "2",
+                           "--eval-episodes", "1", "--test-episodes", "1", "--max-episode-steps", "20",
+                           "--learning-starts", "30", "--batch-size", "16", "--buffer-size", "500",
+                           "--n-action-samples", "32", "--checkpoint-every", "0", "--log-every", "3"], "episode 3/"),
+    ],
+)  # fmt: skip
+def test_sigterm_checkpoints_and_the_resumed_run_equals_an_uninterrupted_one(
+    tmp_path, script, options, marker
+):
+    cmd = [sys.executable, str(ROOT / script), *options]
+    full = subprocess.run(
+        [*cmd, "--run-name", "full"], cwd=tmp_path, capture_output=True, text=True, timeout=600
+    )
+    assert full.returncode == 0, full.stderr[-2000:]
+    code, out = terminate_after([*cmd, "--run-name", "cut"], tmp_path, marker)
+    assert code == 130 and "checkpoint written" in out, out[-2000:]
+    cut = tmp_path / "runs" / "cut"
+    assert (
+        (cut / "checkpoint.pt").exists()
+        and not (cut / "summary.json").exists()
+        and not (cut / "lock").exists()
+    )
+    resumed = subprocess.run([*cmd, "--run-name", "cut", "--resume"], cwd=tmp_path, capture_output=True, text=True,
+                             timeout=600)  # fmt: skip
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert (cut / "eval.jsonl").read_text() == (tmp_path / "runs" / "full" / "eval.jsonl").read_text()
