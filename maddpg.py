@@ -15,8 +15,10 @@ import atexit
 import json
 import math
 import os
+import platform
 import random
 import signal
+import subprocess
 import sys
 import threading
 import time
@@ -63,6 +65,8 @@ class Args:
     """if toggled, continue runs/{run_name} from its checkpoint.pt (needs --run-name)"""
     checkpoint_every: int = 1000
     """write runs/{run_name}/checkpoint.pt every this many episodes (0: never)"""
+    keep_checkpoint: bool = False
+    """if toggled, keep checkpoint.pt when the run completes (it holds the whole replay memory)"""
 
     # Environment and experiment
     scenario: str = "Ant"
@@ -144,7 +148,7 @@ RESUMABLE_CHANGES = {
     "wandb_entity",
     "log_every",
 }
-RESUMABLE_CHANGES |= {"save_model", "capture_video", "checkpoint_every", "total_episodes"}
+RESUMABLE_CHANGES |= {"save_model", "capture_video", "checkpoint_every", "total_episodes", "keep_checkpoint"}
 
 
 def check_args(args: Args) -> None:
@@ -284,6 +288,31 @@ STOP = threading.Event()  # set by SIGTERM or Ctrl-C: checkpoint at the end of t
 def request_stop(signum, frame) -> None:
     STOP.set()
     signal.signal(signal.SIGINT, signal.default_int_handler)  # a second Ctrl-C stops at once
+
+
+def provenance() -> dict:
+    """Where a run came from: the code's git commit (dirty: with uncommitted changes), Python, the platform
+    and the package versions (written into config.json)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    git = ["git", "-C", os.path.dirname(os.path.abspath(__file__))]
+    try:
+        commit = subprocess.run(
+            [*git, "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10
+        ).stdout
+        status = subprocess.run(
+            [*git, "status", "--porcelain"], capture_output=True, text=True, timeout=10
+        ).stdout
+    except (OSError, subprocess.SubprocessError):
+        commit, status = "", ""
+    packages = {}
+    for name in ("torch", "numpy", "mujoco", "gymnasium", "gymnasium-robotics", "pettingzoo", "tyro"):
+        try:
+            packages[name] = version(name)
+        except PackageNotFoundError:
+            packages[name] = None
+    return {"git_commit": commit.strip() or None, "git_dirty": bool(status.strip()) if commit.strip() else None,
+            "python": platform.python_version(), "platform": platform.platform(), "packages": packages}  # fmt: skip
 
 
 def take_lock(run_dir: str) -> None:
@@ -430,6 +459,7 @@ if __name__ == "__main__":
         elif any(os.path.exists(os.path.join(run_dir, f)) for f in ("checkpoint.pt", "summary.json")):
             raise ValueError(f"{run_dir} already holds a run; use --resume or another --run-name")
         take_lock(run_dir)
+        print(f"run folder: {run_dir}", flush=True)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
@@ -505,7 +535,7 @@ if __name__ == "__main__":
 
     os.makedirs(run_dir, exist_ok=True)
     config = vars(args) | {"method": METHOD, "env_id": env_id, "agents": list(env.agents)}
-    config |= {"script": os.path.basename(__file__), "run_name": run_name}
+    config |= {"script": SCRIPT, "run_name": run_name, "provenance": provenance()}
     with open(os.path.join(run_dir, "config.json"), "w") as f:
         json.dump(config, f, indent=2)
     if args.track:
@@ -677,6 +707,8 @@ if __name__ == "__main__":
     summary |= {"n_updates": n_updates, "timing_s": timing}
     with open(os.path.join(run_dir, "summary.json"), "w") as f:
         json.dump(summary, f, indent=2)
+    if not args.keep_checkpoint and os.path.exists(ckpt_path):
+        os.remove(ckpt_path)  # the run is complete (summary.json); its checkpoint only held the way there
     writer.close()
     env.close()
     eval_env.close()

@@ -13,8 +13,10 @@ import atexit
 import json
 import math
 import os
+import platform
 import random
 import signal
+import subprocess
 import sys
 import threading
 import time
@@ -56,6 +58,8 @@ class Args:
     """continue runs/{run_name} from its checkpoint.pt (needs --run-name; the run's saved options are used)"""
     checkpoint_every: int = 1000
     """write runs/{run_name}/checkpoint.pt every this many episodes"""
+    keep_checkpoint: bool = False
+    """if toggled, keep checkpoint.pt when the run completes (it holds the whole replay memory)"""
     replay_model: str | None = None
     """instead of training: play one greedy episode of this saved model.pt (with its malfunction) and exit"""
     gif: str | None = None
@@ -162,6 +166,31 @@ STOP = threading.Event()  # set by SIGTERM or Ctrl-C: checkpoint at the end of t
 def request_stop(signum, frame) -> None:
     STOP.set()
     signal.signal(signal.SIGINT, signal.default_int_handler)  # a second Ctrl-C stops at once
+
+
+def provenance() -> dict:
+    """Where a run came from: the code's git commit (dirty: with uncommitted changes), Python, the platform
+    and the package versions (written into config.json)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    git = ["git", "-C", os.path.dirname(os.path.abspath(__file__))]
+    try:
+        commit = subprocess.run(
+            [*git, "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10
+        ).stdout
+        status = subprocess.run(
+            [*git, "status", "--porcelain"], capture_output=True, text=True, timeout=10
+        ).stdout
+    except (OSError, subprocess.SubprocessError):
+        commit, status = "", ""
+    packages = {}
+    for name in ("torch", "numpy", "mujoco", "gymnasium", "gymnasium-robotics", "pettingzoo", "tyro"):
+        try:
+            packages[name] = version(name)
+        except PackageNotFoundError:
+            packages[name] = None
+    return {"git_commit": commit.strip() or None, "git_dirty": bool(status.strip()) if commit.strip() else None,
+            "python": platform.python_version(), "platform": platform.platform(), "packages": packages}  # fmt: skip
 
 
 def take_lock(run_dir: str) -> None:
@@ -390,6 +419,7 @@ if __name__ == "__main__":
         take_lock(run_dir)
     except ValueError as e:
         fail(str(e))
+    print(f"run folder: {run_dir}", flush=True)
     for sig in (signal.SIGTERM, signal.SIGINT):  # stop cleanly: checkpoint at the episode's end, then exit
         signal.signal(sig, request_stop)
 
@@ -444,7 +474,7 @@ if __name__ == "__main__":
         os.makedirs(run_dir, exist_ok=True)
         config = asdict(args) | {"method": method, "env_id": "gridworld", "agents": agents}
         with open(os.path.join(run_dir, "config.json"), "w") as f:
-            json.dump(config | {"script": SCRIPT} | algo_config, f, indent=2)
+            json.dump(config | {"script": SCRIPT, "provenance": provenance()} | algo_config, f, indent=2)
         open(eval_path, "w").close()
 
     if args.track:
@@ -619,5 +649,9 @@ if __name__ == "__main__":
     summary |= {"time_split_s": time_split}  # this process only (a resumed run timed its last part)
     with open(os.path.join(run_dir, "summary.json"), "w") as f:
         json.dump(summary, f, indent=2)
+    if not args.keep_checkpoint and os.path.exists(checkpoint_path):
+        os.remove(
+            checkpoint_path
+        )  # the run is complete (summary.json); its checkpoint only held the way there
     print("time split (this process): " + ", ".join(f"{k} {v:.1f} s" for k, v in time_split.items()))
     writer.close()

@@ -23,7 +23,9 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 AGENTS = ("blue", "red", "orange", "green")
 # Tiny runs: every code path (learning, eval rows, the malfunction at episode 20, checkpoints) in seconds.
 TINY = "--total-episodes 40 --malfunction-episode 20 --eval-every 5 --exploration-episodes 10".split()
-TINY += "--checkpoint-every 10 --buffer-size 2000 --hidden-dim 32 --train-iterations 2".split()
+TINY += (
+    "--checkpoint-every 10 --buffer-size 2000 --hidden-dim 32 --train-iterations 2 --keep-checkpoint".split()
+)
 
 
 def run(script, *args, cwd, check=True):

@@ -132,3 +132,22 @@ def test_sigterm_checkpoints_and_the_resumed_run_equals_an_uninterrupted_one(
                              timeout=600)  # fmt: skip
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert (cut / "eval.jsonl").read_text() == (tmp_path / "runs" / "full" / "eval.jsonl").read_text()
+
+
+def test_a_finished_run_names_its_folder_records_provenance_and_drops_its_checkpoint(tmp_path):
+    import json
+
+    proc = subprocess.run([sys.executable, str(ROOT / "vdn_ca.py"), "--run-name", "done", *GRID_TINY], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.splitlines()[0] == "run folder: runs/done"
+    run_dir = tmp_path / "runs" / "done"
+    assert (run_dir / "summary.json").exists() and not (run_dir / "checkpoint.pt").exists()
+    prov = json.loads((run_dir / "config.json").read_text())["provenance"]
+    assert (
+        prov["python"] == ".".join(map(str, sys.version_info[:3]))
+        and prov["packages"]["torch"] == torch.__version__
+    )
+    assert prov["git_commit"] is None or (
+        len(prov["git_commit"]) == 40 and isinstance(prov["git_dirty"], bool)
+    )

@@ -18,7 +18,7 @@ SCRIPT = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))
 TINY = (
     "--total-episodes 6 --malfunction-episode 3 --malfunction-mode lock --eval-every 2 --eval-episodes 1 "
     "--test-episodes 2 --max-episode-steps 20 --learning-starts 40 --buffer-size 1000 --batch-size 16 "
-    "--hidden-size 32 --checkpoint-every 2 --log-every 2 --save-model"
+    "--hidden-size 32 --checkpoint-every 2 --log-every 2 --save-model --keep-checkpoint"
 ).split()
 
 

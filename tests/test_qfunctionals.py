@@ -34,6 +34,7 @@ AGENTS = ("agent_0", "agent_1", "agent_2", "agent_3")
 TINY = ["--total-episodes", "6", "--malfunction-episode", "3", "--eval-every", "2", "--eval-episodes", "2"]
 TINY += ["--test-episodes", "2", "--max-episode-steps", "30", "--learning-starts", "40", "--batch-size", "32"]
 TINY += ["--buffer-size", "1000", "--n-action-samples", "64", "--checkpoint-every", "2", "--log-every", "3"]
+TINY += ["--keep-checkpoint"]  # the tests resume and inspect finished runs from their last checkpoint
 # The locked leg is the malfunction with state (its joint angles), so resuming it is the harder case.
 CA = ["--algo", "ca-mqf", "--malfunction-mode", "lock", "--run-name", "a"]
 

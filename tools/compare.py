@@ -26,6 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from report import load_runs  # noqa: E402  (the same tolerant log reader as the report)
 
 IGNORED = {"run_name", "exp_name", "resume", "save_model", "capture_video", "log_every", "checkpoint_every"}
+IGNORED |= {"provenance", "keep_checkpoint", "branch_from", "malfunction_checkpoint", "print_every"}
 
 
 @dataclass
