@@ -8,6 +8,7 @@ Each agent is its own DQN learning from its own reward r_i; the four networks ar
 """
 
 import atexit
+import importlib.util
 import json
 import math
 import os
@@ -143,6 +144,8 @@ def check_args(args: Args, agents: list[str]) -> None:
             raise ValueError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
     if args.resume and not args.run_name:
         raise ValueError("--resume needs --run-name (the run to continue)")
+    if args.track and importlib.util.find_spec("wandb") is None:
+        raise ValueError("--track needs wandb (pip install wandb)")
     if args.gif and not args.replay_model:
         raise ValueError("--gif needs --replay-model")
 
@@ -458,16 +461,16 @@ if __name__ == "__main__":
         open(eval_path, "w").close()
 
     if args.track:
-        try:
-            import wandb
-        except ImportError:
-            fail("--track needs wandb (pip install wandb)")
+        import wandb
+
         wandb.init(
             project=args.wandb_project_name,
             entity=args.wandb_entity,
             sync_tensorboard=True,
             config=vars(args),
             name=run_name,
+            id=run_name,  # one W&B run per run folder: a resumed run continues it
+            resume="allow",
             save_code=True,
         )
     writer = SummaryWriter(run_dir, purge_step=global_step if checkpoint else None)

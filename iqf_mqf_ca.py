@@ -10,6 +10,7 @@ CA-MQF: Q_tot = sum_j c_j Q_j with c the relational graph's column sums, switche
 """
 
 import atexit
+import importlib.util
 import itertools
 import json
 import math
@@ -199,6 +200,8 @@ def check_args(args: Args) -> None:
         raise ValueError(f"--exploration-noise must be >= 0, got {args.exploration_noise}")
     if args.resume and not args.run_name:
         raise ValueError("--resume needs --run-name (the run directory to continue)")
+    if args.track and importlib.util.find_spec("wandb") is None:
+        raise ValueError("--track needs wandb (pip install wandb)")
     if args.huber_delta <= 0:
         raise ValueError(f"--huber-delta must be > 0, got {args.huber_delta}")
     if args.max_grad_norm is not None and args.max_grad_norm <= 0:
@@ -647,7 +650,7 @@ if __name__ == "__main__":
         import wandb
 
         wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
-                   config=config, name=run_name, save_code=True, resume="allow")  # fmt: skip
+                   config=config, name=run_name, id=run_name, save_code=True, resume="allow")  # fmt: skip
     writer = SummaryWriter(run_dir, purge_step=global_step if args.resume or args.branch_from else None)
     writer.add_text(
         "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in config.items())

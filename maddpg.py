@@ -12,6 +12,7 @@ Nothing is told about the malfunction: the agents must adapt from the reward alo
 """
 
 import atexit
+import importlib.util
 import json
 import math
 import os
@@ -177,6 +178,8 @@ def check_args(args: Args) -> None:
         raise ValueError(f"--exploration-noise must be >= 0, got {args.exploration_noise}")
     if args.resume and not args.run_name:
         raise ValueError("--resume needs --run-name (the run directory to continue)")
+    if args.track and importlib.util.find_spec("wandb") is None:
+        raise ValueError("--track needs wandb (pip install wandb)")
     if args.huber_delta <= 0:
         raise ValueError(f"--huber-delta must be > 0, got {args.huber_delta}")
     if args.tau_every_step and args.tau_per == "update":
@@ -542,7 +545,7 @@ if __name__ == "__main__":
         import wandb
 
         wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
-                   config=config, name=run_name, save_code=True, resume="allow")  # fmt: skip
+                   config=config, name=run_name, id=run_name, save_code=True, resume="allow")  # fmt: skip
     writer = SummaryWriter(run_dir, purge_step=global_step if args.resume else None)
     writer.add_text(
         "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in config.items())

@@ -151,3 +151,14 @@ def test_a_finished_run_names_its_folder_records_provenance_and_drops_its_checkp
     assert prov["git_commit"] is None or (
         len(prov["git_commit"]) == 40 and isinstance(prov["git_dirty"], bool)
     )
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_track_without_wandb_is_a_one_line_error_before_anything_is_written(run_main, tmp_path, script):
+    import importlib.util
+
+    if importlib.util.find_spec("wandb") is not None:
+        pytest.skip("wandb is installed here")
+    code, err = run_main(script, tmp_path, "--track", "--run-name", "t")
+    assert code == 2 and err.strip().splitlines()[-1] == "error: --track needs wandb (pip install wandb)"
+    assert not (tmp_path / "runs").exists()
