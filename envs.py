@@ -98,9 +98,7 @@ def parse_layout(layout: str) -> tuple[int, int, dict[str, tuple[int, int]], lis
             elif ch in AGENT_LETTERS:
                 name = AGENT_LETTERS[ch]
                 if name in agents:
-                    raise ValueError(
-                        f"layout has agent {ch!r} ({name}) twice: at {agents[name]} and {(r, c)}"
-                    )
+                    raise ValueError(f"layout has agent {ch!r} ({name}) twice: at {agents[name]} and {(r, c)}")
                 agents[name] = (r, c)
             elif ch != ".":
                 raise ValueError(
@@ -120,9 +118,7 @@ class GridWorld(ParallelEnv):
 
     metadata = {"name": "gridworld_v0", "render_modes": ["human", "ansi", "rgb_array"], "render_fps": 4}
 
-    def __init__(
-        self, layout=DEFAULT_LAYOUT, max_steps=25, push_reward=1.0, render_mode=None, max_cycles=None
-    ):
+    def __init__(self, layout=DEFAULT_LAYOUT, max_steps=25, push_reward=1.0, render_mode=None, max_cycles=None):
         max_steps = max_steps if max_cycles is None else max_cycles  # PettingZoo's name for the step limit
         if isinstance(max_steps, bool) or not isinstance(max_steps, int | np.integer) or max_steps < 1:
             raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
@@ -185,9 +181,7 @@ class GridWorld(ParallelEnv):
         replaced by a uniformly random one (from the env's np_random); reversed, up/down and left/right swap.
         """
         if mode not in GRID_MALFUNCTIONS:
-            raise ValueError(
-                f"unknown malfunction mode {mode!r}; choose one of {', '.join(GRID_MALFUNCTIONS)}"
-            )
+            raise ValueError(f"unknown malfunction mode {mode!r}; choose one of {', '.join(GRID_MALFUNCTIONS)}")
         if agent is None:
             self._malfunctioning = -1
         elif agent in self.possible_agents:
@@ -417,6 +411,23 @@ gridworld_env = _aec(gridworld_parallel_env)
 gridworld_v0 = types.SimpleNamespace(parallel_env=gridworld_parallel_env, env=gridworld_env)
 
 
+def greedy_episode(env: GridWorld, act, frames: list | None = None):
+    """One episode of the policy ``act`` ((n_agents, obs_dim) array -> actions) on the fast path; the
+    grid-world and a greedy policy are deterministic, so one episode is the exact test. Returns each agent's
+    episode reward, the episode length and which agents consumed a resource; ``frames`` collects renders."""
+    obs = env.reset_array()
+    returns, consumed, length = np.zeros(env.n_agents), np.zeros(env.n_agents, bool), 0
+    if frames is not None:
+        frames.append(env.render())
+    while True:
+        obs, rewards, terminated, truncated, info = env.step_array(act(obs))
+        returns, consumed, length = returns + rewards, consumed | (info["consumed"] > 0), length + 1
+        if frames is not None:
+            frames.append(env.render())
+        if terminated or truncated:
+            return returns, length, consumed
+
+
 def save_animation(frames: list[np.ndarray], path: str, fps: int = 4) -> None:
     """Write RGB frames to ``path`` as a .gif (imageio/pillow) or .mp4 (imageio-ffmpeg)."""
     import imageio.v2 as imageio  # lazy: only needed when videos are captured
@@ -539,9 +550,7 @@ def make_ant(
     if len(healthy_z_range) != 2 or not all(isinstance(v, numbers.Real) for v in healthy_z_range):
         raise ValueError(f"healthy_z_range must be (low, high), got {healthy_z_range!r}")
     if render_mode not in (None, "rgb_array", "depth_array", "human"):
-        raise ValueError(
-            f"render_mode must be None, 'rgb_array', 'depth_array' or 'human', got {render_mode!r}"
-        )
+        raise ValueError(f"render_mode must be None, 'rgb_array', 'depth_array' or 'human', got {render_mode!r}")
 
     # gymnasium_robotics announces an unrelated Adroit reward change on import; keep stderr for our errors.
     with contextlib.redirect_stderr(io.StringIO()), warnings.catch_warnings():
@@ -585,9 +594,7 @@ class MaMuJoCoTeam:
     they had at failure by narrowing model.jnt_range to that angle, kept across reset().
     """
 
-    def __init__(
-        self, mamujoco, max_episode_steps: int, upside_down_penalty: float, terminate_upside_down: bool
-    ):
+    def __init__(self, mamujoco, max_episode_steps: int, upside_down_penalty: float, terminate_upside_down: bool):
         import mujoco
         from gymnasium.envs.mujoco.ant_v5 import AntEnv
 
@@ -696,13 +703,9 @@ class MaMuJoCoTeam:
                 raise ValueError(f"malfunction mode {mode!r} needs {need}, got {strength!r}")
         self.malfunction_strength = strength if mode in DEFAULT_STRENGTH else None
         if agent is not None and agent not in self.agents:
-            raise ValueError(
-                f"unknown agent {agent!r} for the malfunction; agents are {', '.join(self.agents)}"
-            )
+            raise ValueError(f"unknown agent {agent!r} for the malfunction; agents are {', '.join(self.agents)}")
         if mode not in MALFUNCTION_MODES:
-            raise ValueError(
-                f"unknown malfunction mode {mode!r}; choose one of {', '.join(MALFUNCTION_MODES)}"
-            )
+            raise ValueError(f"unknown malfunction mode {mode!r}; choose one of {', '.join(MALFUNCTION_MODES)}")
         m = self.model
         if agent is not None and mode == "lock":
             dead = self.actuators[agent]
@@ -884,8 +887,7 @@ class TeamParallelEnv(pettingzoo.ParallelEnv):
         self.agents = []
         self.render_mode = team.render_mode
         self.observation_spaces = {
-            a: gymnasium.spaces.Box(-np.inf, np.inf, (team.obs_dim,), np.float32)
-            for a in self.possible_agents
+            a: gymnasium.spaces.Box(-np.inf, np.inf, (team.obs_dim,), np.float32) for a in self.possible_agents
         }
         self.state_space = gymnasium.spaces.Box(-np.inf, np.inf, team.state().shape, np.float32)
         self.action_spaces = {
@@ -964,3 +966,37 @@ def ant_parallel_env(max_cycles: int | None = None, **kwargs) -> TeamParallelEnv
 
 ant_env = _aec(ant_parallel_env)
 ant_team_v0 = types.SimpleNamespace(parallel_env=ant_parallel_env, env=ant_env)  # = metadata["name"]
+
+
+def episode_seed(seed: int, stream: int, index: int) -> int:
+    """An env seed for every (run seed, stream, episode): the env's RNG then never needs checkpointing, and a
+    stream (0 training, 1 evaluation, 2 tests) never perturbs another."""
+    return int(np.random.SeedSequence([seed, stream, index]).generate_state(1)[0])
+
+
+def evaluate_team(env: MaMuJoCoTeam, act, n_episodes: int, seed: int, stream: int, frames=None) -> dict:
+    """``n_episodes`` episodes of the policy ``act`` (observations -> actions) on the seeds of ``stream``:
+    mean and std team return, mean final distance from the origin, and the first episode's (x, y) path;
+    ``frames`` collects the renders."""
+    returns, distances, trajectory = [], [], []
+    for k in range(n_episodes):
+        obs, _ = env.reset(seed=episode_seed(seed, stream, k))
+        if frames is not None:
+            frames.append(env.render())
+        ep_return, done = 0.0, False
+        while not done:
+            obs, reward, terminated, truncated, info = env.step(act(obs))
+            ep_return, done = ep_return + reward, terminated or truncated
+            if k == 0:
+                trajectory.append([round(float(info["x"]), 4), round(float(info["y"]), 4)])
+            if frames is not None:
+                frames.append(env.render())
+        returns.append(ep_return)
+        distances.append(float(info["distance_from_origin"]))
+    return {
+        "team_return": float(np.mean(returns)),
+        "team_return_std": float(np.std(returns)),
+        "origin_distance": float(np.mean(distances)),
+        "n_episodes": n_episodes,
+        "trajectory": trajectory,
+    }

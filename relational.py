@@ -57,9 +57,7 @@ class RelationalGraph:
         w = np.array(self.weights, dtype=np.float64)
         n = len(agents)
         if w.shape != (n, n):
-            raise ValueError(
-                f"relational graph weights have shape {w.shape}, expected ({n}, {n}) for {n} agents"
-            )
+            raise ValueError(f"relational graph weights have shape {w.shape}, expected ({n}, {n}) for {n} agents")
         for i, j in np.argwhere(~((w >= 0) & (w <= 1))):  # also catches NaN
             raise ValueError(f"relational graph weight {agents[i]}>{agents[j]} = {w[i, j]} is not in [0, 1]")
         w.flags.writeable = False
@@ -125,9 +123,7 @@ def _parse_side(text: str, agents: tuple[str, ...]) -> np.ndarray:
             src, _, dst = (s.strip() for s in edge.partition(">"))
             for name in (src, dst):
                 if name not in agents:
-                    raise ValueError(
-                        f"relational graph names unknown agent {name!r} (agents: {', '.join(agents)})"
-                    )
+                    raise ValueError(f"relational graph names unknown agent {name!r} (agents: {', '.join(agents)})")
             try:
                 w[agents.index(src), agents.index(dst)] = float(weight) if weight.strip() else 1.0
             except ValueError:
@@ -142,15 +138,9 @@ def _json_side(side, agents: tuple[str, ...], order: tuple[str, ...], path: str)
         return _parse_side(side, agents)
     if isinstance(side, dict) and "weights" in side:
         rows = side["weights"]
-        if not (
-            isinstance(rows, list) and all(isinstance(r, list) and all(map(_is_number, r)) for r in rows)
-        ):
+        if not (isinstance(rows, list) and all(isinstance(r, list) and all(map(_is_number, r)) for r in rows)):
             raise ValueError(f"{path}: 'weights' is not a numeric matrix (numbers, not strings or booleans)")
-        w = (
-            np.array(rows, dtype=np.float64)
-            if rows and len({len(r) for r in rows}) == 1
-            else np.zeros((0, 0))
-        )
+        w = np.array(rows, dtype=np.float64) if rows and len({len(r) for r in rows}) == 1 else np.zeros((0, 0))
         if w.shape != (len(order), len(order)):
             raise ValueError(f"{path}: weights have shape {w.shape}, expected ({len(order)}, {len(order)})")
         idx = [order.index(a) for a in agents]
@@ -160,9 +150,7 @@ def _json_side(side, agents: tuple[str, ...], order: tuple[str, ...], path: str)
             if not _is_number(weight):
                 raise ValueError(f"{path}: edge {edge!r} has weight {weight!r}, not a number")
         return _parse_side(",".join(f"{k}:{v}" for k, v in side["edges"].items()), agents)
-    raise ValueError(
-        f"{path}: each of 'before'/'after' must be {{'weights': ...}}, {{'edges': ...}} or a string"
-    )
+    raise ValueError(f"{path}: each of 'before'/'after' must be {{'weights': ...}}, {{'edges': ...}} or a string")
 
 
 def _is_number(x) -> bool:

@@ -105,6 +105,4 @@ if __name__ == "__main__":
         rate = n / seconds
         print(f"  {name:34s} {rate:7.0f} env steps/s  {1e6 / rate:6.1f} us/step  {rate / raw_rate:5.2f}x raw")
     ratio = n / best["MaMuJoCoTeam.step (fast path)"] / raw_rate
-    print(
-        f"fast path / raw physics = {ratio:.3f} (target >= 0.9): {'OK' if ratio >= 0.9 else 'BELOW TARGET'}"
-    )
+    print(f"fast path / raw physics = {ratio:.3f} (target >= 0.9): {'OK' if ratio >= 0.9 else 'BELOW TARGET'}")

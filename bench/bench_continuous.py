@@ -1,10 +1,9 @@
-"""Ant training speed: env steps/s of a real training run (acting + learning), split into env / act / learn.
+"""Ant training speed: env steps/s of a real training run (acting + learning), split into env / the rest.
 
-Each entry of SCRIPTS is run as a subprocess for a short budget (a few hundred learning updates after a
-short warm-up, evaluation nearly off) and its summary.json timers are read back: "env" is env.step, "act"
-choosing the actions (network forward + exploration), "learn" the replay sampling, update and target update
-(update every 10 env steps, batch 512, as in the paper). To add a script (e.g. MADDPG), add an entry to
-SCRIPTS: it only needs the shared experiment shell (the same options and summary.json "timing_s").
+Each entry of SCRIPTS is run under bench/timed_run.py for a short budget (a few hundred learning updates
+after a short warm-up, evaluation nearly off): "env" is env.step, "act+learn" choosing the actions (network
+forward + exploration), the replay sampling, update and target update (every 10 env steps, batch 512, as in
+the paper) and logging. To add a script, add an entry to SCRIPTS: it only needs the shared experiment shell.
 The machine may be shared and noisy, so compare entries measured side by side in one run.
 
     python bench/bench_continuous.py                       # CA-MQF with the defaults, 1 torch thread
@@ -36,32 +35,21 @@ SCRIPTS = {
 
 
 def bench_script(name: str, episodes: int, learning_starts: int, threads: int, extra: list[str]) -> dict:
-    """Run one short training and return its timers; the run directory is thrown away."""
+    """Run one short training under bench/timed_run.py and return its split; the run directory is thrown away."""
     with tempfile.TemporaryDirectory() as tmp:
-        cmd = [sys.executable, os.path.join(ROOT, SCRIPTS[name][0]), *SCRIPTS[name][1:]]
+        cmd = [sys.executable, os.path.join(ROOT, "bench", "timed_run.py"), "split.json", *SCRIPTS[name]]
         cmd += ["--total-episodes", str(episodes), "--malfunction-episode", str(episodes // 2)]
-        cmd += [
-            "--learning-starts",
-            str(learning_starts),
-            "--eval-every",
-            str(episodes),
-            "--eval-episodes",
-            "1",
-        ]
+        cmd += ["--learning-starts", str(learning_starts), "--eval-every", str(episodes), "--eval-episodes", "1"]
         cmd += ["--test-episodes", "1", "--checkpoint-every", "0", "--log-every", str(episodes)]
         cmd += ["--torch-threads", str(threads), "--run-name", "bench", *extra]
         subprocess.run(cmd, cwd=tmp, check=True, stdout=subprocess.DEVNULL)
-        with open(os.path.join(tmp, "runs", "bench", "summary.json")) as f:
-            summary = json.load(f)
-    t, updates = summary["timing_s"], summary["n_updates"]
-    steps = summary["global_step"] - learning_starts  # the timers start when learning starts
-    train = t["env"] + t["act"] + t["learn"]
+        with open(os.path.join(tmp, "split.json")) as f:
+            split = json.load(f)
+    steps, updates = split["summary"]["global_step"], split["summary"]["n_updates"]
     return {
-        "sps": steps / train,  # env steps per second of acting + stepping + learning
-        "env_ms": 1e3 * t["env"] / steps,
-        "act_ms": 1e3 * t["act"] / steps,
-        "learn_ms": 1e3 * t["learn"] / steps,
-        "update_ms": 1e3 * t["learn"] / max(updates, 1),
+        "sps": steps / (split["wall_s"] - split["eval_s"]),  # env steps per second of training (warm-up included)
+        "env_ms": 1e3 * split["env_s"] / steps,
+        "rest_ms": 1e3 * split["rest_s"] / steps,  # acting, learning and logging, per env step
         "steps": steps,
         "updates": updates,
     }
@@ -146,7 +134,7 @@ if __name__ == "__main__":
             print(f"matmul {precision} {threads} thread(s): {rate / 1e9:.0f} GFLOP/s -> QF ceiling "
                   f"{ceiling[threads, precision]:.0f} env steps/s", flush=True)  # fmt: skip
     print(f"{'script':8s} {'threads':>7s} {'prec':>5s} {'SPS':>6s} {'of ceiling':>10s} {'env ms':>7s} "
-          f"{'act ms':>7s} {'learn ms':>8s} {'ms/update':>9s}")  # fmt: skip
+          f"{'act+learn ms':>12s}")  # fmt: skip
     fp32_ceiling = ceiling.get((1, "fp32"), ceiling[next(iter(ceiling))])
     for name in args.which:
         for threads in args.threads:
@@ -157,7 +145,7 @@ if __name__ == "__main__":
                 r = bench_script(name, args.episodes, args.learning_starts, threads, extra)
                 share = f"{r['sps'] / fp32_ceiling:.0%}" if name != "maddpg" else "—"
                 print(f"{name:8s} {threads:7d} {precision:>5s} {r['sps']:6.0f} {share:>10s} {r['env_ms']:7.3f} "
-                      f"{r['act_ms']:7.3f} {r['learn_ms']:8.3f} {r['update_ms']:9.2f}", flush=True)  # fmt: skip
+                      f"{r['rest_ms']:12.3f}", flush=True)  # fmt: skip
     print("'of ceiling': SPS / the fp32 1-thread matmul ceiling above")
-    print("ms per env step after the warm-up: env = env.step, act = choosing actions (greedy of N samples +")
-    print("noise), learn = the update every 10 steps (sampling, TD loss, Adam, soft target) spread over them")
+    print("ms per env step (the warm-up included): env = env.step, act+learn = choosing actions (greedy of N")
+    print("samples + noise), the update every 10 steps (sampling, TD loss, Adam, soft target) and logging")

@@ -1,4 +1,4 @@
-"""Speed of the discrete scripts: episodes/s, env steps/s and where the time goes (env, acting, learning).
+"""Speed of the discrete scripts: episodes/s, env steps/s and where the time goes (env, evaluation, the rest).
 
 Part 1 runs idqn.py, VDN and CA-VDN (vdn_ca.py) one after the other as real runs on a schedule scaled down
 from the default one (same shape: malfunction at 1/4, each epsilon decay over 1/10 of the episodes) and
@@ -36,17 +36,19 @@ METHODS = {
 
 
 def time_script(method: str, episodes: int, workdir: str) -> dict:
+    """One run under bench/timed_run.py: its summary.json and the env / evaluation / rest split."""
     script, *extra = METHODS[method]
     schedule = ["--total-episodes", str(episodes), "--malfunction-episode", str(episodes // 4)]
     schedule += ["--exploration-episodes", str(max(1, episodes // 10)), "--checkpoint-every", str(episodes)]
     name = f"bench_{method}_{episodes}"
-    cmd = [sys.executable, os.path.join(REPO, script), *extra, *schedule, "--run-name", name]
+    split = os.path.join(workdir, f"{name}.json")
+    cmd = [sys.executable, os.path.join(REPO, "bench", "timed_run.py"), split, script, *extra, *schedule]
     start = time.perf_counter()
-    subprocess.run(cmd, cwd=workdir, check=True, stdout=subprocess.DEVNULL)
+    subprocess.run([*cmd, "--run-name", name], cwd=workdir, check=True, stdout=subprocess.DEVNULL)
     process_wall = time.perf_counter() - start
-    with open(os.path.join(workdir, "runs", name, "summary.json")) as f:
-        summary = json.load(f)
-    return summary | {"process_wall_s": process_wall}
+    with open(split) as f:
+        timed = json.load(f)
+    return timed["summary"] | {"split": timed, "process_wall_s": process_wall}
 
 
 def train_step_us(kind: str, flush_denormal: bool, steps: int) -> float:
@@ -67,9 +69,7 @@ def train_step_us(kind: str, flush_denormal: bool, steps: int) -> float:
 
     else:
         nets = [
-            nn.Sequential(
-                nn.Linear(obs_dim, 128), nn.ReLU(), nn.Linear(128, 128), nn.ReLU(), nn.Linear(128, n_actions)
-            )
+            nn.Sequential(nn.Linear(obs_dim, 128), nn.ReLU(), nn.Linear(128, 128), nn.ReLU(), nn.Linear(128, n_actions))
             for _ in range(n)
         ]
         optimizers = [torch.optim.Adam(m.parameters(), lr=1e-3) for m in nets]
@@ -106,29 +106,22 @@ if __name__ == "__main__":
 
     print(
         f"Part 1: real runs of {args.episodes} episodes (1 torch thread each), "
-        + (
-            "the default schedule"
-            if args.episodes == DEFAULT_EPISODES
-            else f"extrapolated to {DEFAULT_EPISODES}"
-        )
+        + ("the default schedule" if args.episodes == DEFAULT_EPISODES else f"extrapolated to {DEFAULT_EPISODES}")
     )
-    header = f"{'method':8s} {'episodes/s':>10s} {'steps/s':>8s} {'env':>6s} {'acting':>7s} {'learning':>8s}"
-    print(header + f" {'other':>6s} {'wall s':>7s} {'est. 20000-episode wall':>24s}")
+    header = f"{'method':8s} {'episodes/s':>10s} {'steps/s':>8s} {'env':>6s} {'eval':>6s} {'act+learn':>9s}"
+    print(header + f" {'wall s':>7s} {'est. 20000-episode wall':>24s}")
     with tempfile.TemporaryDirectory() as workdir:
         for method in args.methods:
             s = time_script(method, args.episodes, workdir)
-            wall, split = s["wall_time_s"], s["time_split_s"]
-            share = {k: 100 * v / wall for k, v in split.items()}
-            other = 100 - share["env"] - share["acting"] - share["learning"]
+            wall, split = s["wall_time_s"], s["split"]
+            share = {k: 100 * split[f"{k}_s"] / wall for k in ("env", "eval", "rest")}
             estimate = wall * DEFAULT_EPISODES / args.episodes
             print(
                 f"{method:8s} {args.episodes / wall:10.1f} {s['global_step'] / wall:8.0f} {share['env']:5.1f}%"
-                f" {share['acting']:6.1f}% {share['learning']:7.1f}% {other:5.1f}% {wall:7.1f}"
+                f" {share['eval']:5.1f}% {share['rest']:8.1f}% {wall:7.1f}"
                 f" {estimate / 60:17.1f} min{'' if args.episodes == DEFAULT_EPISODES else ' (est.)'}"
             )
-            print(
-                f"{'':8s} (process incl. start-up: {s['process_wall_s']:.1f} s, {s['global_step']} env steps)"
-            )
+            print(f"{'':8s} (process incl. start-up: {s['process_wall_s']:.1f} s, {s['global_step']} env steps)")
 
     print(f"\nPart 2: one gradient step, 4 agents x batch 32, 2x128 MLPs (CPU time, mean of {args.steps})")
     results = {}

@@ -38,18 +38,14 @@ from relational import graph_pair, team_reward
 p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
 p.add_argument("--graph", default="vdn", help="relational graph: vdn, green_priority, ... (relational.py)")
 p.add_argument("--frames", type=int, default=25_000, help="env steps in total (25 per episode)")
-p.add_argument(
-    "--malfunction-frame", type=int, default=0, help="green fails after this many frames (0: never)"
-)
+p.add_argument("--malfunction-frame", type=int, default=0, help="green fails after this many frames (0: never)")
 p.add_argument("--seed", type=int, default=0)
 args = p.parse_args()
 torch.manual_seed(args.seed)
 torch.set_num_threads(1)
 
 pz_env = envs.gridworld_parallel_env()
-env = PettingZooWrapper(
-    pz_env, group_map=MarlGroupMapType.ALL_IN_ONE_GROUP, categorical_actions=True, seed=args.seed
-)
+env = PettingZooWrapper(pz_env, group_map=MarlGroupMapType.ALL_IN_ONE_GROUP, categorical_actions=True, seed=args.seed)
 before, after = graph_pair(args.graph, pz_env.possible_agents, "green")
 n_agents, n_actions = len(pz_env.possible_agents), pz_env.action_space("green").n
 

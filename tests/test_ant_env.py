@@ -55,9 +55,7 @@ def test_parallel_api():
 def test_fast_path_matches_mamujoco(scenario, agent_conf, options):
     """Same observations as MaMuJoCo's own per-agent builder, and same rewards as the stock env."""
     team = make_ant(scenario, agent_conf, **options)
-    stock = mamujoco_v1.parallel_env(
-        scenario, agent_conf, agent_obsk=1, **team.mamujoco.single_agent_env.spec.kwargs
-    )
+    stock = mamujoco_v1.parallel_env(scenario, agent_conf, agent_obsk=1, **team.mamujoco.single_agent_env.spec.kwargs)
     obs, _ = team.reset(seed=7)
     stock.reset(seed=7)
     rng = np.random.default_rng(0)
@@ -77,9 +75,7 @@ def test_fast_path_matches_mamujoco(scenario, agent_conf, options):
             break
         assert reward == stock_rew["agent_0"]
         for i, agent in enumerate(team.agents):
-            np.testing.assert_array_equal(
-                obs[i, : len(stock_obs[agent])], stock_obs[agent].astype(np.float32)
-            )
+            np.testing.assert_array_equal(obs[i, : len(stock_obs[agent])], stock_obs[agent].astype(np.float32))
 
 
 def test_reward_parts_add_up():
@@ -182,9 +178,7 @@ def test_lock_mode_holds_the_leg():
 
 
 def model_arrays(model):
-    return {
-        k: getattr(model, k).copy() for k in dir(model) if isinstance(getattr(model, k, None), np.ndarray)
-    }
+    return {k: getattr(model, k).copy() for k in dir(model) if isinstance(getattr(model, k, None), np.ndarray)}
 
 
 def test_clearing_restores_the_model():
@@ -282,9 +276,7 @@ def test_render_colours_each_leg_and_greys_the_failed_one():
     assert (m.geom_rgba[leg] != colour).any()
     team.set_malfunction(None)
     np.testing.assert_array_equal(m.geom_rgba[leg], colour)
-    assert (
-        not make_ant().model.geom_rgba[leg].tolist() == colour.tolist()
-    )  # training envs keep the stock look
+    assert not make_ant().model.geom_rgba[leg].tolist() == colour.tolist()  # training envs keep the stock look
 
 
 def test_video(tmp_path):
@@ -307,9 +299,7 @@ def test_video(tmp_path):
     team.close()
 
 
-@pytest.mark.parametrize(
-    "mode,strength,expected", [("weak", 0.5, 0.5), ("weak", None, 0.25), ("reversed", None, -1.0)]
-)
+@pytest.mark.parametrize("mode,strength,expected", [("weak", 0.5, 0.5), ("weak", None, 0.25), ("reversed", None, -1.0)])
 def test_weak_and_reversed_legs_scale_their_torques(mode, strength, expected):
     team = make_ant()
     team.reset(seed=0)

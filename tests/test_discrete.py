@@ -23,9 +23,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 AGENTS = ("blue", "red", "orange", "green")
 # Tiny runs: every code path (learning, eval rows, the malfunction at episode 20, checkpoints) in seconds.
 TINY = "--total-episodes 40 --malfunction-episode 20 --eval-every 5 --exploration-episodes 10".split()
-TINY += (
-    "--checkpoint-every 10 --buffer-size 2000 --hidden-dim 32 --train-iterations 2 --keep-checkpoint".split()
-)
+TINY += "--checkpoint-every 10 --buffer-size 2000 --hidden-size 32 --train-iterations 2 --keep-checkpoint".split()
 
 
 def run(script, *args, cwd, check=True):
@@ -107,9 +105,7 @@ def test_td_losses_by_hand():
     # Huber (delta 1): errors 3 and 1 -> 2.5 and 0.5; weighted Q: 9 and 2 -> 8.5 and 1.5; delta 4: 4.5, 0.5
     assert vdn_ca.td_loss(q_taken, targets, after, False, "huber").item() == pytest.approx((2.5 + 0.5) / 2)
     assert vdn_ca.td_loss(q_taken, targets, after, True, "huber").item() == pytest.approx((8.5 + 1.5) / 2)
-    assert vdn_ca.td_loss(q_taken, targets, after, False, "huber", 4.0).item() == pytest.approx(
-        (4.5 + 0.5) / 2
-    )
+    assert vdn_ca.td_loss(q_taken, targets, after, False, "huber", 4.0).item() == pytest.approx((4.5 + 0.5) / 2)
     # IDQN per agent: blue error 1 in one sample -> 0.5 / 2; green errors 1, 1 -> (0.5 + 0.5) / 2
     assert idqn.td_loss(q_taken, per_agent, "huber").item() == pytest.approx(0.25 + 0 + 0 + 0.5)
 
@@ -166,9 +162,7 @@ def test_smoke_run_writes_the_logging_contract(tmp_path, script, extra, method):
     assert [(r["episode"], r["phase"]) for r in tests] == [(20, "before"), (40, "after")]
     assert [r["phase"] for r in evals] == ["before"] * 4 + ["after"] * 4
     for r in log:
-        assert set(r["returns"]) == set(AGENTS) and r["team_return"] == pytest.approx(
-            sum(r["returns"].values())
-        )
+        assert set(r["returns"]) == set(AGENTS) and r["team_return"] == pytest.approx(sum(r["returns"].values()))
         assert r["n_episodes"] == 1 and 1 <= r["episode_length"] <= 25
         assert r["train_team_return"] == pytest.approx(sum(r["train_returns"].values()))
     summary = json.loads((run_dir / "summary.json").read_text())
@@ -176,10 +170,9 @@ def test_smoke_run_writes_the_logging_contract(tmp_path, script, extra, method):
     assert (summary["total_episodes"], summary["malfunction_episode"]) == (40, 20)
     assert any(f.startswith("events.out.tfevents") for f in os.listdir(run_dir))
     assert "episode 20: green malfunctions" in proc.stdout and "episodes/s" in proc.stdout
-    assert (run_dir / "model.pt").exists() and (run_dir / "model_before.pt").exists()
     # replay the saved policy (malfunction applied) into a GIF
-    replay = main(script, "--replay-model", str(run_dir / "model.pt"), "--gif", "ep.gif", cwd=tmp_path)
-    assert "malfunctioning: green" in replay.stdout and (tmp_path / "ep.gif").stat().st_size > 0
+    replay = main("tools/replay.py", str(run_dir / "model.pt"), "--out", "ep.gif", cwd=tmp_path)
+    assert "malfunction: True" in replay.stdout and (tmp_path / "ep.gif").stat().st_size > 0
 
 
 @pytest.mark.parametrize("reset", [True, False])
@@ -201,12 +194,12 @@ def test_graph_switches_exactly_at_the_malfunction(tmp_path):
     """VDN and CA-VDN share the before-graph (self-loops), so with one seed they train identically up to
     the malfunction; the CA graph changes the training from the first episode after it."""
     budget = ["--total-episodes", "21", "--malfunction-episode", "20", "--eval-every", "5", "--save-model"]
+    budget += ["--checkpoint-every", "20"]  # the checkpoint at episode 20 holds the networks before the switch
     for graph in ("vdn", "green_priority"):
         main("vdn_ca.py", *TINY, *budget, "--relational-graph", graph, "--run-name", graph, cwd=tmp_path)
+    files = {"_before": "checkpoint.pt", "": "model.pt"}
     models = {
-        (graph, when): torch.load(tmp_path / "runs" / graph / f"model{when}.pt", weights_only=True)[
-            "q_network"
-        ]
+        (graph, when): torch.load(tmp_path / "runs" / graph / files[when], weights_only=True)["nets"]["q_network"]
         for graph in ("vdn", "green_priority")
         for when in ("_before", "")
     }
@@ -227,7 +220,7 @@ def test_same_seed_same_log_and_another_seed_differs(tmp_path):
 @pytest.mark.parametrize("script", ["idqn.py", "vdn_ca.py"])
 def test_killed_run_resumes_to_the_uninterrupted_log(tmp_path, script):
     budget = ["--total-episodes", "300", "--malfunction-episode", "150", "--eval-every", "10"]
-    budget += ["--exploration-episodes", "50", "--checkpoint-every", "40", "--hidden-dim", "32"]
+    budget += ["--exploration-episodes", "50", "--checkpoint-every", "40", "--hidden-size", "32"]
     main(script, *budget, "--run-name", "whole", cwd=tmp_path)
     proc = subprocess.Popen(
         [sys.executable, os.path.join(REPO, script), *budget, "--run-name", "killed"],
@@ -273,8 +266,11 @@ def test_resume_from_a_missing_or_corrupt_checkpoint_changes_nothing(tmp_path):
     [
         (["--relational-graph", "blue_priority"], "unknown relational graph"),
         (["--relational-graph", "self|self,purple>green"], "unknown agent 'purple'"),
-        (["--malfunction-agent", "purple"], "--malfunction-agent 'purple'"),
-        (["--malfunction-episode", "30000"], "--malfunction-episode 30000 is not below --total-episodes"),
+        (["--malfunction-agent", "purple"], "--malfunction-agent must be one of"),
+        (["--malfunction-episode", "30000"], "--malfunction-episode must be below --total-episodes"),
+        (["--td-loss", "cubic"], "invalid choice 'cubic' for argument '--td-loss'"),
+        (["--seed", "x"], "--seed"),
+        (["--sed", "3"], "Unrecognized options: --sed"),
         (["--total-episodes", "0"], "--total-episodes must be positive"),
         (["--batch-size", "-1"], "--batch-size must be positive"),
         (["--exploration-episodes", "0"], "--exploration-episodes must be positive"),
@@ -283,7 +279,6 @@ def test_resume_from_a_missing_or_corrupt_checkpoint_changes_nothing(tmp_path):
         (["--gamma", "1.5"], "--gamma must be in [0, 1]"),
         (["--layout", "*..*/.bq./*..*"], "unknown letter 'q'"),
         (["--resume"], "--resume needs --run-name"),
-        (["--replay-model", "missing.pt"], "cannot load model"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(tmp_path, args, message):
@@ -334,3 +329,18 @@ def test_ca_vdn_learns_the_rescue(tmp_path):
     assert sum(rescued) >= 2, outcomes
     assert sum(before["green"] > 0 for before, _, _ in outcomes) >= 2, outcomes
     shutil.rmtree(tmp_path / "runs")
+
+
+def test_the_readme_snippet_loads_a_saved_model_and_acts(tmp_path):
+    """The README's "Use a trained model" code, run as written against a model saved here."""
+    main("vdn_ca.py", *TINY, "--save-model", "--run-name", "ca", cwd=tmp_path)
+    readme = open(os.path.join(REPO, "README.md")).read()
+    snippet = readme.split("## Use a trained model")[1].split("```python\n")[1].split("```")[0]
+    out, here = io.StringIO(), os.getcwd()
+    os.chdir(tmp_path)
+    try:
+        with contextlib.redirect_stdout(out):
+            exec(compile(snippet, "README.md", "exec"), {})
+    finally:
+        os.chdir(here)
+    assert "'green':" in out.getvalue() and "green on a resource:" in out.getvalue()

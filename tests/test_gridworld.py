@@ -14,8 +14,7 @@ def positions(env):
     obs = env.state()
     scale = np.array([env.n_rows - 1, env.n_cols - 1])
     return {
-        a: tuple(int(v) for v in np.rint(obs[2 * i : 2 * i + 2] * scale))
-        for i, a in enumerate(env.possible_agents)
+        a: tuple(int(v) for v in np.rint(obs[2 * i : 2 * i + 2] * scale)) for i, a in enumerate(env.possible_agents)
     }
 
 
@@ -54,9 +53,7 @@ def test_spaces_and_shapes():
         assert obs[a].dtype == np.float32 and env.observation_space(a).contains(obs[a])
         np.testing.assert_array_equal(obs[a], env.state())
     # blue (1,1), red (1,2), orange (2,1), green (2,2) scaled by 3; then four unconsumed resources.
-    np.testing.assert_allclose(
-        env.state(), np.r_[[1, 1, 1, 2, 2, 1, 2, 2], [0, 0, 0, 0]] / np.r_[[3] * 8, [1] * 4]
-    )
+    np.testing.assert_allclose(env.state(), np.r_[[1, 1, 1, 2, 2, 1, 2, 2], [0, 0, 0, 0]] / np.r_[[3] * 8, [1] * 4])
     assert env.state_space.contains(env.state())
 
 
@@ -332,9 +329,7 @@ def test_render_rgb_array(tmp_path):
     assert tuple(first[16, 48]) == (230, 180, 20)  # unconsumed resource at (0, 1)
     assert (first[32:64, 64:96] == 0).all(axis=-1).any()  # black cross on broken green at (1, 2)
     env.step({"blue": RIGHT, "green": IDLE})  # blue consumes (0, 1)
-    env.step(
-        {"blue": DOWN, "green": IDLE}
-    )  # and leaves it: the consumed marker is a grey outline, centre empty
+    env.step({"blue": DOWN, "green": IDLE})  # and leaves it: the consumed marker is a grey outline, centre empty
     last = env.render()
     assert tuple(last[16, 48]) == (245, 245, 245) and (last[0:32, 32:64] == 160).all(axis=-1).any()
 
@@ -351,9 +346,7 @@ def test_render_rgb_array(tmp_path):
 def test_reversed_and_random_malfunctions():
     env = GridWorld()
     env.reset(seed=1)
-    env.set_malfunction(
-        "green", "reversed"
-    )  # green (2, 2): right becomes left, into orange? no: (2, 1) is orange
+    env.set_malfunction("green", "reversed")  # green (2, 2): right becomes left, into orange? no: (2, 1) is orange
     env.step({"blue": IDLE, "red": IDLE, "orange": IDLE, "green": DOWN})  # down becomes up, into red: a push
     assert positions(env)["green"] == (2, 2) and positions(env)["red"] == (0, 2)  # green pushed red up
     env.reset(seed=1)

@@ -50,9 +50,7 @@ def test_a_checkpoint_of_another_script_or_format_is_refused(run_main, tmp_path,
     last = err.strip().splitlines()[-1]
     assert code == 2 and last.startswith("error: ") and "Traceback" not in err
     assert (written_by or "unknown") in last if written_by != "self" else "format 1" in last
-    assert (run_dir / "checkpoint.pt").read_bytes() == before and sorted(os.listdir(run_dir)) == [
-        "checkpoint.pt"
-    ]
+    assert (run_dir / "checkpoint.pt").read_bytes() == before and sorted(os.listdir(run_dir)) == ["checkpoint.pt"]
 
 
 # --- one writer per run folder ----------------------------------------------------------------------------
@@ -63,7 +61,7 @@ GRID_TINY = [
     "30",
     "--eval-every",
     "10",
-    "--print-every",
+    "--log-every",
     "20",
 ]
 GRID_TINY += ["--checkpoint-every", "20", "--batch-size", "16", "--buffer-size", "500"]
@@ -72,20 +70,22 @@ GRID_TINY += ["--checkpoint-every", "20", "--batch-size", "16", "--buffer-size",
 def test_a_run_folder_in_use_is_refused_and_a_dead_holders_lock_taken_over(run_main, tmp_path):
     run_dir = tmp_path / "runs" / "x"
     run_dir.mkdir(parents=True)
-    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    hold = "import fcntl, os, sys, time; f = open(sys.argv[1], 'a+'); fcntl.lockf(f, fcntl.LOCK_EX); "
+    hold += "f.write(str(os.getpid())); f.flush(); print('held', flush=True); time.sleep(60)"
+    holder = subprocess.Popen([sys.executable, "-c", hold, str(run_dir / "lock")], stdout=subprocess.PIPE, text=True)
     try:
-        (run_dir / "lock").write_text(str(holder.pid))
+        assert holder.stdout.readline().strip() == "held"
         code, err = run_main("vdn_ca.py", tmp_path, "--run-name", "x", *GRID_TINY)
         assert code == 2 and f"in use by process {holder.pid}" in err.strip().splitlines()[-1]
         assert sorted(os.listdir(run_dir)) == ["lock"]
     finally:
         holder.kill()
         holder.wait()
-    # the holder is gone now: its lock is taken over, the run completes and removes the lock
+    # the holder is gone (killed, its lock file left behind): the OS freed its lock, so the run goes ahead
     proc = subprocess.run([sys.executable, str(ROOT / "vdn_ca.py"), "--run-name", "x", *GRID_TINY], cwd=tmp_path,
                           capture_output=True, text=True, timeout=300)  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert (run_dir / "summary.json").exists() and not (run_dir / "lock").exists()
+    assert (run_dir / "summary.json").exists()
 
 
 # --- SIGTERM (a preempted job) and Ctrl-C write a checkpoint before exiting -----------------------------------
@@ -112,22 +112,14 @@ def terminate_after(cmd, cwd, marker: str, sig=signal.SIGTERM):
                            "--n-action-samples", "32", "--checkpoint-every", "0", "--log-every", "3"], "episode 3/"),
     ],
 )  # fmt: skip
-def test_sigterm_checkpoints_and_the_resumed_run_equals_an_uninterrupted_one(
-    tmp_path, script, options, marker
-):
+def test_sigterm_checkpoints_and_the_resumed_run_equals_an_uninterrupted_one(tmp_path, script, options, marker):
     cmd = [sys.executable, str(ROOT / script), *options]
-    full = subprocess.run(
-        [*cmd, "--run-name", "full"], cwd=tmp_path, capture_output=True, text=True, timeout=600
-    )
+    full = subprocess.run([*cmd, "--run-name", "full"], cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert full.returncode == 0, full.stderr[-2000:]
     code, out = terminate_after([*cmd, "--run-name", "cut"], tmp_path, marker)
     assert code == 130 and "checkpoint written" in out, out[-2000:]
     cut = tmp_path / "runs" / "cut"
-    assert (
-        (cut / "checkpoint.pt").exists()
-        and not (cut / "summary.json").exists()
-        and not (cut / "lock").exists()
-    )
+    assert (cut / "checkpoint.pt").exists() and not (cut / "summary.json").exists() and not (cut / "lock").exists()
     resumed = subprocess.run([*cmd, "--run-name", "cut", "--resume"], cwd=tmp_path, capture_output=True, text=True,
                              timeout=600)  # fmt: skip
     assert resumed.returncode == 0, resumed.stderr[-2000:]
@@ -144,13 +136,8 @@ def test_a_finished_run_names_its_folder_records_provenance_and_drops_its_checkp
     run_dir = tmp_path / "runs" / "done"
     assert (run_dir / "summary.json").exists() and not (run_dir / "checkpoint.pt").exists()
     prov = json.loads((run_dir / "config.json").read_text())["provenance"]
-    assert (
-        prov["python"] == ".".join(map(str, sys.version_info[:3]))
-        and prov["packages"]["torch"] == torch.__version__
-    )
-    assert prov["git_commit"] is None or (
-        len(prov["git_commit"]) == 40 and isinstance(prov["git_dirty"], bool)
-    )
+    assert prov["python"] == ".".join(map(str, sys.version_info[:3])) and prov["packages"]["torch"] == torch.__version__
+    assert prov["git_commit"] is None or (len(prov["git_commit"]) == 40 and isinstance(prov["git_dirty"], bool))
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
@@ -162,3 +149,30 @@ def test_track_without_wandb_is_a_one_line_error_before_anything_is_written(run_
     code, err = run_main(script, tmp_path, "--track", "--run-name", "t")
     assert code == 2 and err.strip().splitlines()[-1] == "error: --track needs wandb (pip install wandb)"
     assert not (tmp_path / "runs").exists()
+
+
+# --- one resume rule: a bare --resume --run-name X continues with the saved options ------------------------
+ANT_TINY = ["--total-episodes", "6", "--malfunction-episode", "3", "--eval-every", "2", "--eval-episodes", "1"]
+ANT_TINY += ["--test-episodes", "1", "--max-episode-steps", "20", "--learning-starts", "30", "--batch-size", "16"]
+ANT_TINY += ["--buffer-size", "500", "--hidden-size", "32", "--checkpoint-every", "2"]
+RESUME_TINY = {"idqn.py": GRID_TINY, "vdn_ca.py": GRID_TINY, "iqf_mqf_ca.py": [*ANT_TINY, "--n-action-samples", "32"]}
+RESUME_TINY["maddpg.py"] = ANT_TINY
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_a_bare_resume_continues_with_the_saved_options_and_refuses_other_ones(tmp_path, script):
+    def run(*argv):
+        return subprocess.run([sys.executable, str(ROOT / script), *argv], cwd=tmp_path, capture_output=True,
+                              text=True, timeout=600)  # fmt: skip
+
+    first = run("--run-name", "x", "--seed", "3", "--keep-checkpoint", *RESUME_TINY[script])
+    assert first.returncode == 0, first.stderr[-2000:]
+    run_dir = tmp_path / "runs" / "x"
+    whole = (run_dir / "eval.jsonl").read_text()
+    (run_dir / "summary.json").unlink()  # back to the last checkpoint, with the rows after it still in the log
+    bare = run("--resume", "--run-name", "x")
+    assert bare.returncode == 0, bare.stderr[-2000:]
+    assert (run_dir / "eval.jsonl").read_text() == whole and (run_dir / "summary.json").exists()
+    other = run("--resume", "--run-name", "x", "--seed", "4", "--gamma", "0.5", "--log-every", "7")
+    last = other.stderr.strip().splitlines()[-1]
+    assert other.returncode == 2 and "other options: --gamma 0.5 (saved: 0.99), --seed 4 (saved: 3)" in last

@@ -114,9 +114,9 @@ def finish(proc):
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    """Two identical tiny runs (one also records videos) and one with the global-state critic."""
+    """Two identical tiny runs and one with the global-state critic."""
     cwd = tmp_path_factory.mktemp("maddpg")
-    procs = [start(cwd, "--run-name", "a", "--capture-video", *TINY), start(cwd, "--run-name", "b", *TINY)]
+    procs = [start(cwd, "--run-name", "a", *TINY), start(cwd, "--run-name", "b", *TINY)]
     procs.append(start(cwd, "--run-name", "s", "--critic-input", "state", *TINY[:-1], "--no-save-model"))
     results = [finish(p) for p in procs]
     for rc, _, err in results:
@@ -150,12 +150,16 @@ def test_smoke_run_follows_the_logging_contract(runs):
     summary = json.loads(read(run / "summary.json"))
     assert summary["before"] == rows[1] and summary["after"] == rows[4]
     assert summary["method"] == "MADDPG" and summary["n_updates"] == summary["global_step"] // 10 - 4 > 0
-    model = torch.load(run / "model.pt", weights_only=False)
+    model = torch.load(run / "model.pt", weights_only=True)["nets"]
     assert model["actor"]["weights.0"].shape == (4, 42, 32)
     assert model["critic"]["weights.0"].shape == (4, 4 * 42 + 4 * 2, 32)  # all observations + actions
     assert "SPS" in results[0][1] and "ETA" in results[0][1]
     assert any(f.startswith("events.out.tfevents") for f in os.listdir(run))
-    assert sorted(os.listdir(run / "videos")) == ["ep2.mp4", "ep4.mp4", "ep6.mp4"]
+    replay = subprocess.run([sys.executable, os.path.join(os.path.dirname(SCRIPT), "tools", "replay.py"),
+                             str(run / "model.pt"), "--out", "a.mp4"], cwd=cwd, capture_output=True, text=True,
+                            timeout=300)  # fmt: skip
+    assert replay.returncode == 0 and "MADDPG, malfunction: True" in replay.stdout, replay.stderr
+    assert (cwd / "a.mp4").stat().st_size > 0
     state_config = json.loads(read(cwd / "runs" / "s" / "config.json"))
     assert state_config["critic_input"] == "state" and (cwd / "runs" / "s" / "summary.json").exists()
 
@@ -175,7 +179,7 @@ def test_resume_equals_uninterrupted(runs):
     rc, _, err = finish(start(cwd, "--run-name", "b", "--resume", *TINY))
     assert rc == 0, err
     assert read(cwd / "runs" / "a" / "eval.jsonl") == read(cwd / "runs" / "b" / "eval.jsonl")
-    a, b = (torch.load(cwd / "runs" / r / "model.pt", weights_only=False) for r in ("a", "b"))
+    a, b = (torch.load(cwd / "runs" / r / "model.pt", weights_only=True)["nets"] for r in ("a", "b"))
     for net in ("actor", "critic"):
         for k, v in a[net].items():
             assert torch.equal(v, b[net][k]), (net, k)
@@ -184,13 +188,12 @@ def test_resume_equals_uninterrupted(runs):
 @pytest.mark.parametrize(
     "argv,message",
     [
-        (["--critic-input", "rgb"], "unknown --critic-input 'rgb'"),
-        (["--actor-learning-rate", "0"], "--actor-learning-rate > 0"),
-        (["--malfunction-agent", "agent_9"], "'agent_9' is not in the env"),
+        (["--critic-input", "rgb"], "invalid choice 'rgb' for argument '--critic-input'"),
+        (["--actor-learning-rate", "0"], "--actor-learning-rate and --huber-delta must be > 0"),
+        (["--malfunction-agent", "agent_9"], "--malfunction-agent must be one of"),
         (["--resume"], "--resume needs --run-name"),
-        (["--resume", "--run-name", "missing"], "no checkpoint to resume from"),
+        (["--resume", "--run-name", "missing"], "no checkpoint at"),
         (["--huber-delta", "-1"], "--huber-delta must be > 0"),
-        (["--tau-per", "update", "--tau-every-step"], "--tau-every-step applies to --tau-per env-step only"),
     ],
 )
 def test_bad_input_exits_2_with_one_line(run_main, tmp_path, argv, message):
@@ -207,7 +210,7 @@ def test_corrupt_checkpoint_and_existing_run_are_refused_untouched(run_main, run
     (run_dir / "checkpoint.pt").write_bytes(b"not a checkpoint")
     before = {p.name: p.read_bytes() for p in run_dir.iterdir() if p.is_file()}
     code, err = run_main("maddpg.py", tmp_path, "--run-name", "a", "--resume", *TINY)
-    assert code == 2 and "corrupt checkpoint" in err.strip().splitlines()[-1] and "Traceback" not in err
+    assert code == 2 and "cannot read" in err.strip().splitlines()[-1] and "Traceback" not in err
     code, err = run_main("maddpg.py", tmp_path, "--run-name", "a", *TINY)
     assert code == 2 and "already holds a run" in err.strip().splitlines()[-1]
     assert {p.name: p.read_bytes() for p in run_dir.iterdir() if p.is_file()} == before
@@ -216,7 +219,7 @@ def test_corrupt_checkpoint_and_existing_run_are_refused_untouched(run_main, run
     argv = ["--run-name", "a", "--resume", "--critic-input", "state", *TINY]
     code, err = run_main("maddpg.py", tmp_path, *argv)
     last = err.strip().splitlines()[-1]
-    assert code == 2 and "written with --critic-input observations, not state" in last
+    assert code == 2 and "written with other options: --critic-input state (saved: observations)" in last
     assert {p.name: p.read_bytes() for p in run_dir.iterdir() if p.is_file()} == before
 
 

@@ -12,9 +12,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_the_wheel_holds_the_modules_and_tools_only(tmp_path):
     src = tmp_path / "src"  # a copy, so the build leaves no build/ folder in the checkout
-    shutil.copytree(
-        ROOT, src, ignore=shutil.ignore_patterns(".git", "runs", "results", "*.egg-info", "build")
-    )
+    shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(".git", "runs", "results", "*.egg-info", "build"))
     cmd = [
         sys.executable,
         "-m",

@@ -58,9 +58,7 @@ def test_malfunction_is_set_and_cleared_on_both_dict_views():
 
 
 def test_torchrl_pettingzoo_wrapper_takes_both_views():
-    pytest.importorskip(
-        "torchrl", reason="torchrl is optional (pip install torchrl); BenchMARL uses this wrapper"
-    )
+    pytest.importorskip("torchrl", reason="torchrl is optional (pip install torchrl); BenchMARL uses this wrapper")
     from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 
     for env in (envs.gridworld_parallel_env(), envs.ant_parallel_env()):

@@ -107,9 +107,7 @@ def test_greedy_action_finds_the_maximum_of_a_known_quadratic():
     peaks = torch.tensor([[0.3, -0.6], [-0.8, 0.1], [0.0, 0.0], [0.9, 0.9]], dtype=torch.float64)
     u, v = peaks[:, 0], peaks[:, 1]
     # monomials 1, a1, a2, a1^2, a1 a2, a2^2; dividing by the scale undoes the basis's 1/|p|^2
-    monomial = torch.stack(
-        [-(u**2) - 2 * v**2, 2 * u, 4 * v, -torch.ones(4), torch.zeros(4), -2 * torch.ones(4)], 1
-    )
+    monomial = torch.stack([-(u**2) - 2 * v**2, 2 * u, 4 * v, -torch.ones(4), torch.zeros(4), -2 * torch.ones(4)], 1)
     coeffs = (monomial / basis.scale)[:, None, :]  # (n_agents, B=1, K)
     torch.manual_seed(0)
     samples = torch.empty(20000, 2, dtype=torch.float64).uniform_(-1, 1)
@@ -271,16 +269,12 @@ def test_clip_gradients_by_hand():
     assert clip_gradients([w], None).item() == pytest.approx(5.0) and w.grad.tolist() == [3.0, 4.0]
     assert clip_gradients([w], 1.0).item() == pytest.approx(5.0)
     assert w.grad.tolist() == pytest.approx([0.6, 0.8], rel=1e-5)
-    assert clip_gradients([w], 10.0).item() == pytest.approx(1.0) and w.grad.tolist() == pytest.approx(
-        [0.6, 0.8]
-    )
+    assert clip_gradients([w], 10.0).item() == pytest.approx(1.0) and w.grad.tolist() == pytest.approx([0.6, 0.8])
 
 
 # --- the experiment -------------------------------------------------------------------------------------
 def run(cwd, *args, check=True):
-    proc = subprocess.run(
-        [sys.executable, SCRIPT, *args], cwd=cwd, capture_output=True, text=True, timeout=300
-    )
+    proc = subprocess.run([sys.executable, SCRIPT, *args], cwd=cwd, capture_output=True, text=True, timeout=300)
     if check:
         assert proc.returncode == 0, proc.stderr[-3000:]
     return proc
@@ -294,7 +288,7 @@ def read_rows(run_dir):
 @pytest.fixture(scope="module")
 def ca_run(tmp_path_factory):
     cwd = tmp_path_factory.mktemp("ca")
-    run(cwd, *CA, "--save-model", "--capture-video", *TINY)
+    run(cwd, *CA, "--save-model", *TINY)
     return cwd
 
 
@@ -317,15 +311,19 @@ def test_ca_mqf_smoke_run_writes_the_logging_contract(ca_run):
     assert summary["before"] == rows[1] and summary["after"] == rows[4]
     assert summary["malfunction_episode"] == 3 and summary["n_updates"] > 0
     assert any(f.startswith("events.out.tfevents") for f in os.listdir(run_dir))
-    assert (run_dir / "model.pt").exists()
-    assert sorted(os.listdir(run_dir / "videos")) == ["ep2.mp4", "ep4.mp4", "ep6.mp4"]
+    # tools/replay.py plays the saved policy with the locked leg and films it
+    replay = subprocess.run([sys.executable, os.path.join(os.path.dirname(SCRIPT), "tools", "replay.py"),
+                             str(run_dir / "model.pt"), "--out", "a.mp4", "--episodes", "2"], cwd=ca_run,
+                            capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert replay.returncode == 0, replay.stderr
+    assert "CA-MQF, malfunction: True; 2 episodes" in replay.stdout and (ca_run / "a.mp4").stat().st_size > 0
 
 
 @pytest.mark.parametrize(
     "algo,method,options",
     [
         ("iqf", "IQF", ["--basis", "fourier", "--target-value", "top-mean", "--td-loss", "huber"]),
-        ("mqf", "MQF", ["--basis", "legendre", "--tau-per", "env-step", "--tau-every-step"]),
+        ("mqf", "MQF", ["--basis", "legendre", "--tau-per", "env-step"]),
         ("mqf", "MQF", ["--bf16", "--tau-per", "update", "--target-value", "double", "--max-grad-norm", "1"]),
     ],
 )
@@ -337,7 +335,6 @@ def test_iqf_and_mqf_smoke_runs_with_other_bases_and_a_locked_leg(tmp_path, algo
 
 
 def test_same_seed_same_log(ca_run, tmp_path):
-    """Also shows that recording videos (done in ca_run only) leaves training untouched."""
     run(tmp_path, *CA, *TINY)
     assert read_rows(tmp_path / "runs" / "a") == read_rows(ca_run / "runs" / "a")
 
@@ -354,8 +351,8 @@ def test_resume_equals_uninterrupted(ca_run, tmp_path, run_main):
     assert code == 2 and "written with other options: --algo iqf (saved: ca-mqf)" in err
     run(tmp_path, *CA, "--save-model", "--resume", *TINY)
     assert read_rows(run_dir) == read_rows(ca_run / "runs" / "a")
-    resumed = torch.load(run_dir / "model.pt", weights_only=False)["qf"]
-    original = torch.load(ca_run / "runs" / "a" / "model.pt", weights_only=False)["qf"]
+    resumed = torch.load(run_dir / "model.pt", weights_only=True)["nets"]["qf"]
+    original = torch.load(ca_run / "runs" / "a" / "model.pt", weights_only=True)["nets"]["qf"]
     assert all(torch.equal(resumed[k], original[k]) for k in original)
     assert json.loads((run_dir / "summary.json").read_text())["before"] == read_rows(run_dir)[1]
 
@@ -377,9 +374,9 @@ def test_diagnostics_reach_tensorboard(tmp_path):
 
 def test_executed_replay_action_is_zero_for_the_failed_leg(tmp_path):
     run(tmp_path, "--algo", "ca-mqf", "--run-name", "e", "--replay-action", "executed", *TINY)
-    ckpt = torch.load(tmp_path / "runs" / "e" / "checkpoint.pt", weights_only=False)  # at episode 4
+    ckpt = torch.load(tmp_path / "runs" / "e" / "checkpoint.pt", weights_only=True)  # at episode 4
     actions, steps = ckpt["memory"]["actions"], 3 * 30  # three healthy 30-step episodes first
-    assert ckpt["episode"] == 4 and actions.shape[1] == 4 * 30  # no flip in these short episodes
+    assert ckpt["loop"]["episode"] == 4 and actions.shape[1] == 4 * 30  # no flip in these short episodes
     assert (actions[1, steps:] == 0).all() and (actions[1, :steps] != 0).all()
     assert (actions[[0, 2, 3], steps:] != 0).all()
 
@@ -402,20 +399,18 @@ def test_bad_branches_are_refused_and_write_nothing(ca_run, run_main, tmp_path):
     shutil.copytree(ca_run / "runs", tmp_path / "runs")
     later = str(tmp_path / "runs" / "a" / "checkpoint.pt")  # episode 4, after the malfunction at 3
     code, err = run_main("iqf_mqf_ca.py", tmp_path, *CA[:-1], "b", "--branch-from", later, *TINY)
-    assert code == 2 and "episode 4, after the malfunction" in err.strip().splitlines()[-1]
+    assert code == 2 and "episode 4, not a malfunction.pt" in err.strip().splitlines()[-1]
     foreign = tmp_path / "maddpg.pt"
     torch.save({"script": "maddpg.py", "args": {}, "episode": 3}, foreign)
     code, err = run_main("iqf_mqf_ca.py", tmp_path, "--run-name", "b", "--branch-from", str(foreign), *TINY)
-    assert code == 2 and "was not written by iqf_mqf_ca.py (script: maddpg.py)" in err
+    assert code == 2 and "is from maddpg.py" in err
     run(tmp_path, "--algo", "mqf", "--run-name", "m", "--malfunction-checkpoint", *TINY)
     point = str(tmp_path / "runs" / "m" / "malfunction.pt")
     code, err = run_main(
         "iqf_mqf_ca.py", tmp_path, "--run-name", "b", "--branch-from", point, "--agent-conf", "2x4", *TINY
     )
-    assert code == 2 and "differing: --agent-conf 2x4 (saved: 4x2)" in err
-    code, err = run_main(
-        "iqf_mqf_ca.py", tmp_path, "--algo", "iqf", "--run-name", "b", "--branch-from", point, *TINY
-    )
+    assert code == 2 and "written with other options: --agent-conf 2x4 (saved: 4x2)" in err
+    code, err = run_main("iqf_mqf_ca.py", tmp_path, "--algo", "iqf", "--run-name", "b", "--branch-from", point, *TINY)
     assert code == 2 and "between mqf and ca-mqf only" in err
     assert not (tmp_path / "runs" / "b").exists()
 
@@ -424,20 +419,19 @@ def test_bad_branches_are_refused_and_write_nothing(ca_run, run_main, tmp_path):
 @pytest.mark.parametrize(
     "args,message",
     [
-        (["--algo", "qmix"], "unknown --algo 'qmix'"),
-        (["--basis", "wavelet"], "unknown --basis 'wavelet'"),
+        (["--algo", "qmix"], "invalid choice 'qmix' for argument '--algo'"),
+        (["--basis", "wavelet"], "invalid choice 'wavelet' for argument '--basis'"),
         (["--relational-graph", "nonsense"], "unknown relational graph 'nonsense'"),
         (["--rank", "0"], "--rank must be >= 1"),
         (["--n-action-samples", "0"], "--n-action-samples must be >= 1"),
-        (["--malfunction-agent", "agent_9"], "'agent_9' is not in the env"),
-        (["--malfunction-mode", "melt"], "unknown --malfunction-mode 'melt'"),
+        (["--malfunction-agent", "agent_9"], "--malfunction-agent must be one of ['agent_0'"),
+        (["--malfunction-mode", "melt"], "invalid choice 'melt' for argument '--malfunction-mode'"),
         (["--resume"], "--resume needs --run-name"),
-        (["--resume", "--run-name", "missing"], "no checkpoint to resume from"),
+        (["--resume", "--run-name", "missing"], "no checkpoint at runs/missing/checkpoint.pt"),
         (["--huber-delta", "0"], "--huber-delta must be > 0"),
         (["--max-grad-norm", "-1"], "--max-grad-norm must be > 0"),
         (["--top-fraction", "1.5"], "--top-fraction must lie in (0, 1]"),
-        (["--tau-per", "update", "--tau-every-step"], "--tau-every-step applies to --tau-per env-step only"),
-        (["--branch-from", "nowhere.pt"], "no checkpoint to resume from at nowhere.pt"),
+        (["--branch-from", "nowhere.pt"], "no checkpoint at nowhere.pt"),
     ],
 )
 def test_bad_input_exits_2_with_one_line(run_main, tmp_path, args, message):
@@ -455,7 +449,7 @@ def test_corrupt_checkpoint_and_existing_run_are_refused_untouched(run_main, tmp
     (run_dir / "eval.jsonl").write_text('{"kind": "eval"}\n')
     before = {p.name: p.read_bytes() for p in run_dir.iterdir()}
     code, err = run_main("iqf_mqf_ca.py", tmp_path, "--resume", "--run-name", "x")
-    assert code == 2 and "corrupt checkpoint" in err.strip().splitlines()[-1] and "Traceback" not in err
+    assert code == 2 and "cannot read" in err.strip().splitlines()[-1] and "Traceback" not in err
     code, err = run_main("iqf_mqf_ca.py", tmp_path, "--run-name", "x")
     assert code == 2 and "already holds a run" in err
     assert {p.name: p.read_bytes() for p in run_dir.iterdir()} == before
@@ -467,9 +461,9 @@ def test_inspect_q_reads_a_checkpoint_and_recomputes_its_q(ca_run, run_main, tmp
 
     ckpt_path = ca_run / "runs" / "a" / "checkpoint.pt"
     r = inspect(Args(str(ckpt_path), last=50))
-    ckpt = torch.load(ckpt_path, weights_only=False)
+    ckpt = torch.load(ckpt_path, weights_only=True)
     memory = ckpt["memory"]
-    assert r["episode"] == ckpt["episode"] == 4 and r["n_transitions"] == 50
+    assert r["episode"] == ckpt["loop"]["episode"] == 4 and r["n_transitions"] == 50
     newest = (memory["pos"] - 1 - np.arange(50)) % len(memory["rewards"])
     assert r["mean_reward"] == pytest.approx(float(memory["rewards"][newest].mean()))
     # Q of the taken actions, recomputed here from the saved online network
@@ -484,4 +478,4 @@ def test_inspect_q_reads_a_checkpoint_and_recomputes_its_q(ca_run, run_main, tmp
     assert all(0 <= a <= 1 for a in r["greedy_abs_action"]) and len(r["max_q"]) == len(r["target_max_q"]) == 4
     (tmp_path / "bad.pt").write_bytes(b"garbage")
     code, err = run_main("tools/inspect_q.py", tmp_path, str(tmp_path / "bad.pt"))
-    assert code == 2 and "corrupt checkpoint" in err and "Traceback" not in err
+    assert code == 2 and "cannot read" in err and "Traceback" not in err

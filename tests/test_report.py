@@ -139,8 +139,7 @@ def test_paper_numbers_are_transcribed_consistently():
 # ---------------------------------------------------------------- recovery metrics
 def curve(before, after, malfunction=100, step=10):
     rows = [
-        {"kind": "eval", "episode": step * (i + 1), "phase": "before", "team_return": v}
-        for i, v in enumerate(before)
+        {"kind": "eval", "episode": step * (i + 1), "phase": "before", "team_return": v} for i, v in enumerate(before)
     ]
     return rows + [
         {"kind": "eval", "episode": malfunction + step * (i + 1), "phase": "after", "team_return": v}
@@ -231,10 +230,7 @@ def test_tables_and_figures_on_synthetic_logs(tmp_path):
         grid_run(runs, f"g__ca-vdn__{seed}", "CA-VDN", seed, [6.0] * 4, after)
         grid_run(runs, f"g__vdn__{seed}", "VDN", seed, [6.0] * 4, [-70.0 - seed] * 4)
     for seed, (ret, dist) in zip([1, 2, 3], [(180.0, 12.0), (190.0, 13.0), (200.0, 14.0)], strict=True):
-        rows = [
-            ant_row("eval", e, "before" if e <= 100 else "after", ret * e / 200, dist)
-            for e in range(20, 201, 20)
-        ]
+        rows = [ant_row("eval", e, "before" if e <= 100 else "after", ret * e / 200, dist) for e in range(20, 201, 20)]
         before, after = (
             ant_row("test", 100, "before", ret, dist),
             ant_row("test", 200, "after", ret + 10, dist - 1),
@@ -251,9 +247,7 @@ def test_tables_and_figures_on_synthetic_logs(tmp_path):
     assert float(t1[("after", "sum", "CA-VDN")]["paper_mean"]) == 37.0
     assert float(t1[("after", "sum", "VDN")]["mean"]) == -288.0 and t1[("after", "sum", "IDQN")]["n"] == "0"
     md1 = (out / "table1.md").read_text()
-    assert (
-        "Student-t" in md1 and "seeds 1–3 (n=3)" in md1 and "200 episodes, malfunction at episode 100" in md1
-    )
+    assert "Student-t" in md1 and "seeds 1–3 (n=3)" in md1 and "200 episodes, malfunction at episode 100" in md1
     assert "-240.00 ± 72.87" in md1  # the paper's VDN sum; ours, with 3 seeds, per seed:
     assert "5.00 / 7.00 / 6.00 (per seed)" in md1
 
@@ -271,9 +265,7 @@ def test_tables_and_figures_on_synthetic_logs(tmp_path):
     assert float(rec["VDN"]["auc_per_episode"]) == pytest.approx(-64.0)  # a straight line: its midpoint
     # the absolute target 0.9 * 22 = 19.8 is never reached by these curves: censored
     assert rec["CA-VDN"]["episodes_to_target_median"] == "inf"
-    assert (
-        (out / "rescue.md").exists() and (out / "comparison.md").exists() and (out / "aggregate.md").exists()
-    )
+    assert (out / "rescue.md").exists() and (out / "comparison.md").exists() and (out / "aggregate.md").exists()
     assert len(read_csv(out / "runs.csv")) == 9
     for name in ("fig_gridworld_curves.png", "fig_ant_curves.png", "fig_ant_trajectories.png"):
         png = out / name
@@ -292,10 +284,7 @@ def test_half_written_last_line_is_read_up_to_it(tmp_path):
     assert set(rows) == {"g__vdn__1", "g__vdn__2"}  # the run is kept, with its 20 complete rows
     assert rows["g__vdn__1"]["final"] == rows["g__vdn__2"]["final"]
     messages = []
-    assert (
-        len(report.read_jsonl(runs / "g__vdn__1" / "eval.jsonl", messages.append)) == 20
-        and len(messages) == 1
-    )
+    assert len(report.read_jsonl(runs / "g__vdn__1" / "eval.jsonl", messages.append)) == 20 and len(messages) == 1
 
 
 def test_empty_or_missing_runs_dir_is_a_one_line_error(tmp_path):
@@ -387,7 +376,7 @@ def test_runner_and_report_on_tiny_real_runs(tmp_path):
         "20",
         "--eval-every",
         "10",
-        "--print-every",
+        "--log-every",
         "20",
     ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
@@ -409,14 +398,10 @@ def test_runner_and_report_on_tiny_real_runs(tmp_path):
         assert (out / name).stat().st_size > 0
     for name in ("fig_gridworld_curves.png", "fig_ant_curves.png", "fig_ant_trajectories.png"):
         assert (out / name).read_bytes()[:4] == b"\x89PNG"
-    summaries = [
-        json.loads((tmp_path / "runs" / f"tiny__vdn_ca__{s}" / "summary.json").read_text()) for s in (1, 2)
-    ]
+    summaries = [json.loads((tmp_path / "runs" / f"tiny__vdn_ca__{s}" / "summary.json").read_text()) for s in (1, 2)]
     t1 = {(r["phase"], r["agent"], r["method"]): r for r in read_csv(out / "table1.csv")}
     for phase, agent in (("after", "sum"), ("before", "green")):
-        values = [
-            s[phase]["team_return"] if agent == "sum" else s[phase]["returns"][agent] for s in summaries
-        ]
+        values = [s[phase]["team_return"] if agent == "sum" else s[phase]["returns"][agent] for s in summaries]
         mean, half, n = report.mean_ci(values)
         row = t1[(phase, agent, "CA-VDN")]
         assert int(row["n"]) == 2 and float(row["mean"]) == pytest.approx(mean)
@@ -458,10 +443,7 @@ def test_compare_lists_differing_options_final_levels_and_peak_td_loss(tmp_path)
                                  "final2_team_return", "final2_origin_distance", "peak_td_loss",
                                  "peak_td_mse_before", "peak_td_mse_after", "peak_abs_q_taken", "peak_grad_norm"}  # fmt: skip
     assert float(rows["fast"]["learning_rate"]) == 1e-3 and float(rows["slow"]["learning_rate"]) == 1e-4
-    assert (
-        float(rows["slow"]["final2_team_return"]) == -25.0
-        and float(rows["fast"]["final2_team_return"]) == 6.5
-    )
+    assert float(rows["slow"]["final2_team_return"]) == -25.0 and float(rows["fast"]["final2_team_return"]) == 6.5
     assert float(rows["slow"]["final2_origin_distance"]) == 3.5
     assert float(rows["fast"]["before_team_return"]) == -1.0
     assert float(rows["fast"]["peak_td_loss"]) == 7e5 and rows["slow"]["peak_td_loss"] == "nan"
@@ -484,9 +466,7 @@ def test_report_refuses_to_overwrite_the_default_results_unless_told(tmp_path):
     (tmp_path / "results" / "table1.md").write_text("committed")
     cmd = [sys.executable, str(ROOT / "tools" / "report.py"), "--no-figures"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=tmp_path)
-    assert (
-        proc.returncode == 2 and "results/ already holds tables (table1.md)" in proc.stderr.splitlines()[-1]
-    )
+    assert proc.returncode == 2 and "results/ already holds tables (table1.md)" in proc.stderr.splitlines()[-1]
     assert (tmp_path / "results" / "table1.md").read_text() == "committed"
     proc = subprocess.run([*cmd, "--force"], capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert proc.returncode == 0 and (tmp_path / "results" / "table1.md").read_text() != "committed"

@@ -90,9 +90,9 @@ def test_protocol_presets(fake):
         runner.Args(protocol="ant", scripts_dir=str(fake), workdir=str(fake)), ["--total-episodes", "600"]
     )
     # Seed by seed, MQF first (CA-MQF branches from it), MADDPG (the slowest) after all the QF runs.
-    assert [j.name for j in ant] == [
-        f"ant__{m}__{s}" for s in (1, 2, 3) for m in ("mqf", "ca-mqf", "iqf")
-    ] + [f"ant__maddpg__{s}" for s in (1, 2, 3)]
+    assert [j.name for j in ant] == [f"ant__{m}__{s}" for s in (1, 2, 3) for m in ("mqf", "ca-mqf", "iqf")] + [
+        f"ant__maddpg__{s}" for s in (1, 2, 3)
+    ]
     cmds = {j.name: j.cmd for j in ant}
     assert cmds["ant__mqf__2"][2:5] == ["--algo", "mqf", "--malfunction-checkpoint"] and len(ant) == 12
     assert cmds["ant__ca-mqf__2"][2:6] == [
@@ -114,11 +114,7 @@ def test_a_branch_starts_once_its_malfunction_checkpoint_exists(fake, capsys):
 
 
 def test_a_branch_whose_checkpoint_never_comes_fails_without_running(fake, capsys):
-    jobs = [
-        runner.Job(
-            "b", [sys.executable, str(fake / "fake.py"), "--run-name", "b"], "fresh", "a", "runs/a/x.pt"
-        )
-    ]
+    jobs = [runner.Job("b", [sys.executable, str(fake / "fake.py"), "--run-name", "b"], "fresh", "a", "runs/a/x.pt")]
     jobs.insert(0, runner.Job("a", [sys.executable, str(fake / "fake.py"), "--run-name", "a"], "fresh"))
     assert runner.dispatch_local(jobs, args_for(fake, workers=2)) == {"a": 0, "b": 1}
     assert "FAILED: b  [runs/a/x.pt was never written]" in capsys.readouterr().out
@@ -133,9 +129,7 @@ def test_local_backend_skips_complete_resumes_checkpointed(fake, capsys):
     (runs / "fake__2" / "checkpoint.pt").write_bytes(b"x")  # interrupted: must get --resume
     assert runner.main(args_for(fake, seeds=[1, 2, 3], workers=2), ["--total-episodes", "5"]) == 0
     assert "3 runs: 1 complete (skipped), 1 to resume, 1 to start" in capsys.readouterr().out
-    assert (runs / "fake__1" / "summary.json").read_text() == "{}" and not (
-        runs / "fake__1" / "stdout.log"
-    ).exists()
+    assert (runs / "fake__1" / "summary.json").read_text() == "{}" and not (runs / "fake__1" / "stdout.log").exists()
     assert argv_of(fake, "fake__2")[-1] == "--resume" and "--resume" not in argv_of(fake, "fake__3")
     log = (runs / "fake__3" / "stdout.log").read_text()
     assert log.startswith("# runner ") and "training fake__3 fresh" in log
@@ -224,9 +218,7 @@ def test_slurm_backend_writes_an_array_that_runs(fake):
     assert argv_of(fake, "fake__2")[-3:] == ["--total-episodes", "7", "--resume"]
     assert not (fake / "runs" / "fake__1").exists()
     assert runner.main(args, ["--total-episodes", "7"]) == 0  # a second array: new files, the first kept
-    assert (
-        len(list((fake / "slurm").glob("commands-*.txt"))) == 2 and commands.read_text().splitlines() == lines
-    )
+    assert len(list((fake / "slurm").glob("commands-*.txt"))) == 2 and commands.read_text().splitlines() == lines
 
 
 def test_slurm_lines_quote_shell_text_in_grid_values(fake):

@@ -90,9 +90,7 @@ def fmt(x) -> str:
 def main(args: Args) -> None:
     if args.final_k < 1:
         raise ValueError(f"--final-k must be >= 1, got {args.final_k}")
-    runs, skipped = load_runs(
-        Path(args.runs_dir), list(args.include), lambda m: print("warning:", m, file=sys.stderr)
-    )
+    runs, skipped = load_runs(Path(args.runs_dir), list(args.include), lambda m: print("warning:", m, file=sys.stderr))
     if not runs:
         raise ValueError(f"no complete runs under {args.runs_dir}/ (incomplete: {', '.join(skipped)})")
     keys = sorted({k for r in runs for k in r.config} - IGNORED)

@@ -19,6 +19,7 @@ import torch
 import tyro
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from iqf_mqf_ca import Args as QFArgs
 from iqf_mqf_ca import Basis, StackedQFunctionals, greedy_actions, load_checkpoint, max_q  # noqa: E402
 
 
@@ -38,15 +39,13 @@ class Args:
 def inspect(args: Args) -> dict:
     if args.last < 1 or args.n_action_samples < 1:
         raise ValueError("--last and --n-action-samples must be >= 1")
-    ckpt = load_checkpoint(args.checkpoint)
+    ckpt, _ = load_checkpoint(args.checkpoint, QFArgs(), set(), set())  # weights only, iqf_mqf_ca.py's format
     if "qf" not in ckpt.get("nets", {}):
         raise ValueError(f"{args.checkpoint} is not an iqf_mqf_ca.py checkpoint (no Q-Functionals in it)")
     run, memory = ckpt["args"], ckpt["memory"]
     n_agents, size, obs_dim = memory["obs"].shape
     act_dim = memory["actions"].shape[-1]
-    idx = torch.as_tensor(
-        (memory["pos"] - 1 - np.arange(min(args.last, size))) % size
-    )  # newest first: a ring
+    idx = torch.as_tensor((memory["pos"] - 1 - np.arange(min(args.last, size))) % size)  # newest first: a ring
     obs, actions = memory["obs"][:, idx], memory["actions"][:, idx]
     basis = Basis(run["basis"], act_dim, run["rank"])
     nets = {}
@@ -60,7 +59,7 @@ def inspect(args: Args) -> dict:
     reward = float(memory["rewards"][idx].mean())
     gamma, horizon = run["gamma"], run["max_episode_steps"]
     return {
-        "episode": ckpt["episode"],
+        "episode": ckpt["loop"]["episode"],
         "n_transitions": len(idx),
         "mean_reward": reward,
         "constant_reward_return": reward * (1 - gamma**horizon) / (1 - gamma),

@@ -203,11 +203,7 @@ def compare_two(a, b, statistic=np.mean) -> dict:
         return {"diff": math.nan, "lo": math.nan, "hi": math.nan, "p": math.nan}
     diff = float(statistic(a) - statistic(b))
     lo, hi = bootstrap_ci((a, b), lambda x, y: statistic(x) - statistic(y))
-    p = (
-        float(stats.mannwhitneyu(a, b, alternative="two-sided").pvalue)
-        if len(a) > 1 and len(b) > 1
-        else math.nan
-    )
+    p = float(stats.mannwhitneyu(a, b, alternative="two-sided").pvalue) if len(a) > 1 and len(b) > 1 else math.nan
     return {"diff": diff, "lo": lo, "hi": hi, "p": p}
 
 
@@ -233,9 +229,7 @@ def recovery_metrics(
     ep = np.array([r["episode"] for r in after], dtype=float)
     ret = np.array([_num(r.get("team_return")) for r in after])
     if before:
-        level = [
-            _num(r.get("team_return")) for r in before if r["episode"] > malfunction_episode - drop_window
-        ]
+        level = [_num(r.get("team_return")) for r in before if r["episode"] > malfunction_episode - drop_window]
         low = ret[ep <= malfunction_episode + drop_window]
         if low.size:
             out["drop"] = float(np.mean(level or [_num(before[-1].get("team_return"))]) - np.min(low))
@@ -245,9 +239,7 @@ def recovery_metrics(
         if reached.size:
             out["episodes_to_target"] = float(ep[reached[0]] - malfunction_episode)
     span = ep[-1] - ep[0]
-    out["auc_per_episode"] = float(
-        ret[0] if span == 0 else np.sum(np.diff(ep) * (ret[1:] + ret[:-1]) / 2) / span
-    )
+    out["auc_per_episode"] = float(ret[0] if span == 0 else np.sum(np.diff(ep) * (ret[1:] + ret[:-1]) / 2) / span)
     if agent is not None and all(isinstance(r.get("consumed"), dict) for r in after):
         rescued = np.array([bool(r["consumed"].get(agent)) for r in after])
         out["rescue_share"] = float(rescued.mean())
@@ -310,9 +302,7 @@ def read_jsonl(path: Path, warn) -> list[dict]:
             rows.append(json.loads(line))
         except json.JSONDecodeError:
             where = "last line" if i == len(lines) - 1 else f"line {i + 1}"
-            warn(
-                f"{path}: {where} is not complete JSON (killed mid-write?); ignored, {len(rows)} rows read so far"
-            )
+            warn(f"{path}: {where} is not complete JSON (killed mid-write?); ignored, {len(rows)} rows read so far")
     return rows
 
 
@@ -339,9 +329,7 @@ def load_runs(runs_dir: Path, include: list[str], warn) -> tuple[list[Run], list
     dirs = [d for d in sorted(runs_dir.iterdir()) if d.is_dir() and any((d / f).is_file() for f in logs)]
     dirs = [d for d in dirs if any(fnmatch.fnmatch(d.name, p) for p in include)]
     if not dirs:
-        raise ValueError(
-            f"no run logs (config.json, eval.jsonl, summary.json) under {runs_dir}/ matching {include}"
-        )
+        raise ValueError(f"no run logs (config.json, eval.jsonl, summary.json) under {runs_dir}/ matching {include}")
     runs, incomplete = [], []
     for d in dirs:
         try:
@@ -377,9 +365,7 @@ def group_runs(runs: list[Run]) -> dict[tuple[str, str], list[Run]]:
         for r in rs:
             budgets.setdefault(r.budget, []).append(r.name)
         if len(budgets) > 1:
-            detail = "; ".join(
-                f"{t} episodes, malfunction at {m}: {', '.join(n)}" for (t, m), n in budgets.items()
-            )
+            detail = "; ".join(f"{t} episodes, malfunction at {m}: {', '.join(n)}" for (t, m), n in budgets.items())
             raise ValueError(f"mixed budgets for {method} on {env_id} ({detail}); select one with --include")
     rank = {m: i for i, m in enumerate(METHOD_ORDER)}
 
@@ -509,9 +495,7 @@ def table2(groups: dict) -> tuple[str, list[str], list[list]]:
             p_ret, p_dist = PAPER_TABLE2[phase].get(m, (None, None))
             p_plain = None if p_ret is None else (p_ret[0] / PAPER_ANT_AGENTS, p_ret[1] / PAPER_ANT_AGENTS)
             cells = [cell(rets), fmt_paper(p_plain), cell(rets, scale), fmt_paper(p_ret)]
-            rows.append(
-                [label if phase == "before" else "", phase, n, *cells, cell(dists), fmt_paper(p_dist)]
-            )
+            rows.append([label if phase == "before" else "", phase, n, *cells, cell(dists), fmt_paper(p_dist)])
             ours = [ret, half, scale * ret, scale * half, dist, dhalf]
             csv_rows.append([m, env, phase, n, *ours, *(p_ret or ("", "")), *(p_dist or ("", ""))])
     md = "\n\n".join(
@@ -553,12 +537,8 @@ def recovery_table(groups: dict, opts: dict) -> tuple[str, list[str], list[list]
         per_run = per_run_metrics(rs, opts)
         col = {k: [p[k] for p in per_run] for k in RECOVERY_KEYS}
         to_target = episodes_text(col["episodes_to_target"]) if env == "gridworld" else "— (no known optimum)"
-        rows.append(
-            [m, env, len(rs), cell(col["drop"]), cell(col["final"]), to_target, cell(col["auc_per_episode"])]
-        )
-        stats_ = [
-            mean_ci([v for v in col[k] if np.isfinite(v)]) for k in ("drop", "final", "auc_per_episode")
-        ]
+        rows.append([m, env, len(rs), cell(col["drop"]), cell(col["final"]), to_target, cell(col["auc_per_episode"])])
+        stats_ = [mean_ci([v for v in col[k] if np.isfinite(v)]) for k in ("drop", "final", "auc_per_episode")]
         med = censored_quantiles(col["episodes_to_target"])[1] if env == "gridworld" else math.nan
         csv_rows.append([m, env, len(rs), *(v for st in stats_ for v in st[:2]), med])
     md = "\n\n".join(
@@ -602,15 +582,9 @@ def rescue_table(groups: dict, opts: dict) -> tuple[str, list[str], list[list]]:
         optimal = sum(_num(r.summary["after"]["team_return"]) >= optimum - 1e-9 for r in rs)
         first = [p["first_rescue"] for p in per_run]
         share = [p["rescue_share"] for p in per_run]
-        lo, hi = (
-            bootstrap_ci((np.asarray(share),), np.mean) if len(share) >= PER_SEED_BELOW else (math.nan,) * 2
-        )
-        share_text = (
-            cell(share) if len(share) < PER_SEED_BELOW else f"{np.mean(share):.2f} [{lo:.2f}, {hi:.2f}]"
-        )
-        rows.append(
-            [m, len(rs), rate(rescued, len(rs)), rate(optimal, len(rs)), episodes_text(first), share_text]
-        )
+        lo, hi = bootstrap_ci((np.asarray(share),), np.mean) if len(share) >= PER_SEED_BELOW else (math.nan,) * 2
+        share_text = cell(share) if len(share) < PER_SEED_BELOW else f"{np.mean(share):.2f} [{lo:.2f}, {hi:.2f}]"
+        rows.append([m, len(rs), rate(rescued, len(rs)), rate(optimal, len(rs)), episodes_text(first), share_text])
         q1, med, q3 = censored_quantiles(first)
         csv_rows.append([m, len(rs), rescued, *wilson(rescued, len(rs)), optimal, *wilson(optimal, len(rs)),
                          med, q1, q3, int(np.sum(~np.isfinite(first))), float(np.mean(share)), lo, hi])  # fmt: skip
@@ -719,17 +693,13 @@ def aggregate_table(groups: dict, opts: dict) -> tuple[str, list[str], list[list
 
 
 def runs_rows(groups: dict, opts: dict) -> tuple[list[str], list[list]]:
-    header = (
-        "run_name method env_id seed total_episodes malfunction_episode before_team_return after_team_return"
-    )
+    header = "run_name method env_id seed total_episodes malfunction_episode before_team_return after_team_return"
     header = header.split() + list(RECOVERY_KEYS)
     rows = []
     for rs in groups.values():
         for r, rec in zip(rs, per_run_metrics(rs, opts), strict=True):
             tests = [_num(r.summary[phase]["team_return"]) for phase in ("before", "after")]
-            rows.append(
-                [r.name, r.method, r.env_id, r.seed, *r.budget, *tests, *(rec[k] for k in RECOVERY_KEYS)]
-            )
+            rows.append([r.name, r.method, r.env_id, r.seed, *r.budget, *tests, *(rec[k] for k in RECOVERY_KEYS)])
     return header, rows
 
 
@@ -761,9 +731,7 @@ def grid_curves(plt, groups: dict):
     grid = [(m, rs) for (env, m), rs in groups.items() if env == "gridworld" and rs[0].evals]
     if not grid:
         return None
-    fig, axes = plt.subplots(
-        1, len(grid), figsize=(max(6.4, 4.2 * len(grid)), 3.6), sharey=True, squeeze=False
-    )
+    fig, axes = plt.subplots(1, len(grid), figsize=(max(6.4, 4.2 * len(grid)), 3.6), sharey=True, squeeze=False)
     for ax, (m, rs) in zip(axes[0], grid, strict=True):
         for agent in rs[0].agents:
             x, test = aligned(rs, lambda row, a=agent: row.get("returns", {}).get(a))
@@ -834,9 +802,7 @@ def profiles(plt, groups: dict, opts: dict):
     fig, axes = plt.subplots(1, len(envs), figsize=(4.2 * len(envs), 3.2), squeeze=False)
     for ax, env in zip(axes[0], envs, strict=True):
         finals = {
-            m: np.array([p["final"] for p in per_run_metrics(rs, opts)])
-            for (e, m), rs in groups.items()
-            if e == env
+            m: np.array([p["final"] for p in per_run_metrics(rs, opts)]) for (e, m), rs in groups.items() if e == env
         }
         values = np.concatenate(list(finals.values()))
         values = values[np.isfinite(values)]
@@ -844,12 +810,8 @@ def profiles(plt, groups: dict, opts: dict):
             continue
         taus = np.linspace(values.min() - 1, values.max() + 1, 200)
         for m, f in finals.items():
-            color = METHOD_COLORS.get(
-                m, {"IDQN": "tab:gray", "VDN": "tab:orange", "CA-VDN": "tab:green"}.get(m)
-            )
-            ax.step(
-                taus, [(f > t).mean() for t in taus], where="post", color=color, label=f"{m} (n={len(f)})"
-            )
+            color = METHOD_COLORS.get(m, {"IDQN": "tab:gray", "VDN": "tab:orange", "CA-VDN": "tab:green"}.get(m))
+            ax.step(taus, [(f > t).mean() for t in taus], where="post", color=color, label=f"{m} (n={len(f)})")
         ax.set(title=env, xlabel=f"τ (final level, last {opts['final_k']} evals)", ylabel="share of runs > τ",
                ylim=(-0.03, 1.03))  # fmt: skip
         ax.legend(fontsize=7)

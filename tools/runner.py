@@ -152,8 +152,7 @@ def plan(args: Args, extra: list[str]) -> list[Job]:
             raise ValueError(f"{opt.split('=')[0]} after -- is set by the runner; remove it")
     if args.protocol:
         methods = [
-            (label, str(Path(args.scripts_dir) / s), opts)
-            for label, s, opts in PROTOCOLS[args.protocol]["runs"]
+            (label, str(Path(args.scripts_dir) / s), opts) for label, s, opts in PROTOCOLS[args.protocol]["runs"]
         ]
         seeds = args.seeds or PROTOCOLS[args.protocol]["seeds"]
         prefix = args.name_prefix or args.protocol
@@ -279,9 +278,7 @@ def dispatch_ray(todo: list[Job], args: Args) -> dict[str, int]:
     try:
         import ray
     except ImportError:
-        raise ValueError(
-            "--backend ray needs the optional extra: pip install -r requirements-ray.txt"
-        ) from None
+        raise ValueError("--backend ray needs the optional extra: pip install -r requirements-ray.txt") from None
     started = not ray.is_initialized()
     if started:  # a caller that already ran ray.init() keeps its own instance
         ray.init(
@@ -292,10 +289,7 @@ def dispatch_ray(todo: list[Job], args: Args) -> dict[str, int]:
     try:
         task = ray.remote(num_cpus=args.ray_cpus_per_run)(run_one)
         cwd = str(Path(args.workdir).resolve())
-        refs = {
-            task.remote(j.cmd, cwd, str(Path(cwd) / "runs" / j.name / "stdout.log"), j.wait_for): j
-            for j in todo
-        }
+        refs = {task.remote(j.cmd, cwd, str(Path(cwd) / "runs" / j.name / "stdout.log"), j.wait_for): j for j in todo}
         results, pending = {}, list(refs)
         try:
             while pending:
@@ -370,8 +364,7 @@ def report_done(job: Job, rc: int, args: Args) -> int:
         return rc
     log = Path(args.workdir) / "runs" / job.name / "stdout.log"
     print(
-        f"{'done' if rc == 0 else f'FAILED (exit {rc})'}: {job.name}"
-        + (f"  [{log}: {last_line(log)}]" if rc else ""),
+        f"{'done' if rc == 0 else f'FAILED (exit {rc})'}: {job.name}" + (f"  [{log}: {last_line(log)}]" if rc else ""),
         flush=True,
     )
     return rc
