@@ -30,6 +30,7 @@ import torch.nn as nn
 import tyro
 from torch.utils.tensorboard import SummaryWriter
 
+import detection
 import envs
 
 
@@ -71,6 +72,15 @@ class Args:
     """the agent that malfunctions ('none': nobody; the epsilon reset and graph switch still happen)"""
     malfunction_episode: int = 5000
     """the malfunction happens after this many training episodes [inferred]"""
+    malfunction_mode: Literal["immobile", "random", "reversed"] = "immobile"
+    """immobile: it acts idle (the paper's; it can be pushed); random: a random action; reversed: moves swapped"""
+    detection: Literal["oracle", "behaviour", "return"] = "oracle"
+    """who tells the team: oracle (the schedule, the paper's assumption) or detection.py from what the team
+    observes: behaviour (moves that do not do what they should) or return (a drop of the team return)"""
+    detection_threshold: float = 10.0
+    """the behaviour detector's CUSUM threshold [chosen on seeds 101-105: docs/detection.md]"""
+    return_threshold: float = 30.0
+    """the return detector's CUSUM threshold [chosen on seeds 101-105: docs/detection.md]"""
     total_episodes: int = 20000
     """total training episodes [inferred]"""
     eval_every: int = 50
@@ -326,6 +336,8 @@ if __name__ == "__main__":
         malfunctioning = None if args.malfunction_agent == "none" else args.malfunction_agent
         # ALGO LOGIC: no relational graph; each agent has its own reward
         method, algo_config = "IDQN", {}
+        detector = None if args.detection == "oracle" else detection.Detector(args.detection, agents, env.n_rows,
+                                                                           env.n_cols, args.detection_threshold, args.return_threshold)  # fmt: skip
         lock = take_lock(run_dir)
     except ValueError as e:
         fail(e)
@@ -349,6 +361,7 @@ if __name__ == "__main__":
     # TRY NOT TO MODIFY: the loop state; a checkpoint holds all of it, so that a resumed run continues exactly.
     episode, global_step, n_updates, eval_lines, wall_time_s, malfunction, tests = 0, 0, 0, 0, 0.0, False, {}
     window, epsilon_origin = [[0.0] * n_agents, 0, 0.0], 0  # training returns, episodes and loss since the last row
+    reacted, named = False, malfunctioning  # whether the team has reacted (oracle: at the malfunction) and to whom
     if checkpoint is None:
         config = asdict(args) | {"method": method, "env_id": "gridworld", "agents": agents, "script": SCRIPT}
         with open(os.path.join(run_dir, "config.json"), "w") as f:
@@ -359,6 +372,9 @@ if __name__ == "__main__":
         episode, global_step, n_updates, eval_lines, wall_time_s, malfunction, tests, window, epsilon_origin = (
             loop[k] for k in ("episode", "global_step", "n_updates", "eval_lines", "wall_time_s", "malfunction",
                               "tests", "window", "epsilon_origin"))  # fmt: skip
+        reacted, named = loop.get("reacted", malfunction), loop.get("named", malfunctioning)
+        if detector is not None:
+            detector.load_state_dict(loop["detector"])
         with open(eval_path) as f:
             kept = f.readlines()[:eval_lines]  # rows written after the checkpoint are redone
         with open(eval_path + ".tmp", "w") as f:
@@ -366,8 +382,8 @@ if __name__ == "__main__":
         os.replace(eval_path + ".tmp", eval_path)
     window_returns, window_episodes, window_loss = np.array(window[0]), window[1], window[2]
     phase = ("before", "after")[malfunction]
-    env.set_malfunction(malfunctioning if malfunction else None)
-    eval_env.set_malfunction(malfunctioning if malfunction else None)
+    env.set_malfunction(malfunctioning if malfunction else None, args.malfunction_mode)
+    eval_env.set_malfunction(malfunctioning if malfunction else None, args.malfunction_mode)
     if args.track:
         import wandb
 
@@ -389,6 +405,8 @@ if __name__ == "__main__":
             # All resources consumed is terminal; the time limit is not, unless --no-bootstrap-truncated.
             done = terminated or (truncated and not args.bootstrap_truncated)
             memory.add(obs=obs, actions=actions, rewards=rewards, next_obs=next_obs, dones=done)
+            if detector is not None and not reacted:
+                detector.step(obs, actions, next_obs)
             obs, episode_returns, global_step = next_obs, episode_returns + rewards, global_step + 1
             if terminated or truncated:
                 break
@@ -442,12 +460,24 @@ if __name__ == "__main__":
             window_returns, window_episodes, window_loss = np.zeros(n_agents), 0, 0.0
             last_team_return = row["team_return"]
 
-        if episode == args.malfunction_episode:
+        if episode == args.malfunction_episode:  # the world: the agent breaks down
             malfunction, phase = True, "after"
-            env.set_malfunction(malfunctioning)
-            eval_env.set_malfunction(malfunctioning)
-            epsilon_origin = episode if args.reset_epsilon else epsilon_origin
-            print(f"episode {episode}: {args.malfunction_agent} malfunctions, epsilon reset: {args.reset_epsilon}")
+            env.set_malfunction(malfunctioning, args.malfunction_mode)
+            eval_env.set_malfunction(malfunctioning, args.malfunction_mode)
+        alarm = (
+            None
+            if detector is None or reacted
+            else detector.episode_end(float(episode_returns.sum()), episode, global_step)
+        )
+        if not reacted and (alarm or (detector is None and malfunction)):  # the team is told, or finds out
+            reacted, epsilon_origin = True, episode if args.reset_epsilon else epsilon_origin
+            if alarm:
+                named = alarm["agent"]
+                with open(eval_path, "a") as f:
+                    f.write(json.dumps({"kind": "alarm", "phase": phase} | alarm) + "\n")
+                eval_lines += 1
+                writer.add_scalar("detection/alarm_episode", episode, global_step)
+            print(f"episode {episode}: {named} malfunctions, epsilon reset: {args.reset_epsilon}")  # fmt: skip
         if episode % args.log_every == 0 or episode == args.total_episodes:
             elapsed = time.time() - start_time
             rate = (episode - start_episode) / elapsed
@@ -459,7 +489,8 @@ if __name__ == "__main__":
             window = [window_returns.tolist(), window_episodes, window_loss]
             loop = dict(episode=episode, global_step=global_step, n_updates=n_updates, eval_lines=eval_lines, tests=tests,
                         wall_time_s=wall_time_s + time.time() - start_time, malfunction=malfunction, window=window,
-                        epsilon_origin=epsilon_origin)  # fmt: skip
+                        epsilon_origin=epsilon_origin, reacted=reacted, named=named)  # fmt: skip
+            loop |= {"detector": detector.state_dict()} if detector is not None else {}
             save_checkpoint(checkpoint_path, training_state(args, nets, optimizers, memory, rng, **loop))
         if stopping:
             print(f"stopped at episode {episode}; checkpoint written, continue with --resume --run-name {run_name}")

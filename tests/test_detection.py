@@ -1,0 +1,98 @@
+"""detection.py: the CUSUM arithmetic on hand-computed numbers, no unexplained failure in a healthy team, the
+failed agent named for every grid-world malfunction mode, and the scripts acting on the alarm."""
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import detection
+import envs
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def random_play(mode, steps=4000, seed=0):
+    env, rng = envs.make_gridworld(), np.random.default_rng(seed)
+    env.set_malfunction("green" if mode else None, mode or "immobile")
+    detector = detection.MoveDetector(4, env.n_rows, env.n_cols, threshold=10.0)
+    obs = env.reset_array(seed=seed)
+    for _ in range(steps):
+        actions = rng.integers(5, size=4)
+        next_obs, _, terminated, truncated, _ = env.step_array(actions)
+        detector.step(obs, actions, next_obs)
+        obs = env.reset_array() if terminated or truncated else next_obs
+    return detector
+
+
+def test_a_healthy_team_has_no_unexplained_failed_move():
+    detector = random_play(None, steps=20000)
+    assert min(detector.attempts) > 5000 and detector.failures == [0, 0, 0, 0] and max(detector.stat) == 0.0
+
+
+@pytest.mark.parametrize("mode", envs.GRID_MALFUNCTIONS)
+def test_every_malfunction_mode_is_pinned_on_green(mode):
+    detector = random_play(mode)
+    assert detector.suspect() == 3 and detector.stat[3] > 100 * max(detector.stat[:3] + [0.1])
+    assert detector.crossed_at is not None and detector.crossed_at < 100  # within a few episodes of random play
+
+
+def test_bernoulli_cusum_increments_by_hand():
+    # p0 0.02, p1 0.5: a failure adds log(25) = 3.219, a clean move log(0.5 / 0.98) = -0.673, floored at 0
+    m = detection.MoveDetector(1, 1, 2, threshold=6.0)
+    right, idle = [4], [0]
+    at_left = np.array([[0.0, 0.0]], np.float32)  # the agent in cell (0, 0) of a 1x2 grid
+    at_right = np.array([[0.0, 1.0]], np.float32)
+    m.step(at_left, right, at_left)  # tried to move right into a free cell and stayed: unexplained
+    assert m.stat[0] == pytest.approx(math.log(25)) and m.failures == [1]
+    m.step(at_left, right, at_right)  # a move that did what it should
+    assert m.stat[0] == pytest.approx(math.log(25) + math.log(0.5 / 0.98))
+    m.step(at_right, idle, at_right)  # idle: no expectation, nothing counted
+    assert m.attempts == [2]
+    m.step(at_left, right, at_left)
+    m.step(at_left, right, at_left)
+    assert m.crossed_at == 5 and m.stat[0] > 6.0  # crossed h at the fifth step seen
+
+
+def test_a_contested_cell_explains_the_failure():
+    # a 1x3 grid: agents at both ends move into the middle cell together; both stay, and neither is blamed
+    m = detection.MoveDetector(2, 1, 3, threshold=6.0)
+    obs = np.array([[0.0, 0.0, 0.0, 1.0]] * 2, np.float32)  # (row, col) scaled: agent 0 at col 0, agent 1 at col 2
+    m.step(obs, [4, 3], obs)
+    assert m.attempts == [0, 0] and m.stat == [0.0, 0.0]
+
+
+def test_return_cusum_by_hand():
+    r = detection.ReturnDetector(threshold=5.0, slack=0.5, rate=0.5, warmup=2)
+    r.update(10.0)  # warm-up: mean 10, var 0
+    r.update(12.0)  # warm-up: rate 1/2, mean 11, var (1/2)(0 + 1/2 * 4) = 1
+    assert (r.mean, r.var, r.stat) == (11.0, 1.0, 0.0)
+    r.update(8.0)  # judged first: (11 - 8) / 1 - 0.5 = 2.5
+    assert r.stat == pytest.approx(2.5, rel=1e-5)
+
+
+def test_the_detector_state_survives_a_checkpoint():
+    d = detection.Detector("behaviour", list(envs.AGENTS), 4, 4, threshold=10.0, return_threshold=30.0)
+    d.moves.stat, d.moves.failures, d.returns.n = [0.0, 1.0, 2.0, 3.0], [0, 1, 2, 3], 7
+    e = detection.Detector("behaviour", list(envs.AGENTS), 4, 4, threshold=10.0, return_threshold=30.0)
+    e.load_state_dict(json.loads(json.dumps(d.state_dict())))
+    assert e.state_dict() == d.state_dict()
+
+
+def test_a_script_with_detection_names_green_and_reacts_to_its_alarm(tmp_path):
+    tiny = ["--total-episodes", "60", "--malfunction-episode", "30", "--eval-every", "10", "--hidden-size", "32"]
+    tiny += ["--exploration-episodes", "20", "--train-iterations", "2", "--checkpoint-every", "20"]
+    proc = subprocess.run([sys.executable, os.path.join(REPO, "vdn_ca.py"), *tiny, "--detection", "behaviour",
+                           "--run-name", "d"], cwd=tmp_path, capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    rows = [json.loads(line) for line in (tmp_path / "runs" / "d" / "eval.jsonl").read_text().splitlines()]
+    alarms = [r for r in rows if r["kind"] == "alarm"]
+    assert len(alarms) == 1 and alarms[0]["agent"] == "green" and 30 < alarms[0]["episode"] <= 35
+    assert alarms[0]["crossed_at_step"] > rows[[r["kind"] for r in rows].index("test")]["global_step"]
+    eps = {r["episode"]: r["epsilon"] for r in rows if r["kind"] == "eval"}
+    assert eps[30] == pytest.approx(0.05) and eps[40] > 0.5  # epsilon was reset at the alarm (episode 31-35)
+    assert "episode 3" in proc.stdout and "green malfunctions" in proc.stdout
