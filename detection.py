@@ -18,6 +18,14 @@ Two signals:
       S_i <- max(0, S_i + log(p1 / p0))            after an unexplained failure,
       S_i <- max(0, S_i + log((1 - p1) / (1 - p0))) after a move that did what it should,
   and the alarm names the agent whose S_i first exceeds the threshold h.
+* behaviour, Ant (``DynamicsDetector``): a healthy leg's motion follows its torque. Per agent, a ridge
+  regression of the change of its observation on (observation, chosen action, 1), fitted on replay
+  transitions, splits each prediction into a part u that the chosen action causes and the rest. The score
+  z = <u, -e> / |u| (e the model's error, both in units of the error's healthy spread) is about N(0, 1) while
+  the leg moves as predicted and about |u| once the torque is gone (|u| (1 - f) for a torque weakened to f,
+  2 |u| for a reversed one): a matched filter for "the action did not act". After each fit the level of z
+  under the current policy is learned for 2000 steps; then a CUSUM of z standardized against its running
+  level, S_i <- max(0, S_i + z_i - k), names the first agent to cross h.
 * team return (``ReturnDetector``): a one-sided CUSUM of the episodic team return's standardized drop
   below its running mean and deviation (exponential averages), S <- max(0, S + (mean - R) / sd - k). It
   times a drop; the agent it names is the one with the largest behavioural S_i.
@@ -26,6 +34,8 @@ Two signals:
 from __future__ import annotations
 
 import math
+
+import numpy as np
 
 DELTAS = ((0, 0), (-1, 0), (1, 0), (0, -1), (0, 1))  # envs.py's actions: idle, up, down, left, right
 DETECTIONS = ("oracle", "behaviour", "return")
@@ -40,7 +50,7 @@ class MoveDetector:
         self.n_agents, self.n_rows, self.n_cols, self.threshold = n_agents, n_rows, n_cols, threshold
         self.fail_llr, self.ok_llr = math.log(p1 / p0), math.log((1 - p1) / (1 - p0))
         self.stat, self.attempts, self.failures = [0.0] * n_agents, [0] * n_agents, [0] * n_agents
-        self.steps, self.crossed_at = 0, None  # env steps seen; the step at which a statistic first crossed h
+        self.steps, self.crossed_at, self.crossed_by = 0, None, None  # steps seen; when and who first crossed h
 
     def cells(self, obs_row) -> list[tuple[int, int]]:
         """The agents' (row, col) from an observation row (positions scaled to [0, 1], agents in order)."""
@@ -69,18 +79,89 @@ class MoveDetector:
             self.failures[i] += failed
             self.stat[i] = max(0.0, self.stat[i] + (self.fail_llr if failed else self.ok_llr))
             if self.crossed_at is None and self.stat[i] > self.threshold:
-                self.crossed_at = self.steps
+                self.crossed_at, self.crossed_by = self.steps, i
 
     def suspect(self) -> int:
+        """The agent with the largest statistic now."""
         return max(range(self.n_agents), key=lambda i: self.stat[i])
 
     def state_dict(self) -> dict:
         return {"stat": list(self.stat), "attempts": list(self.attempts), "failures": list(self.failures),
-                "steps": self.steps, "crossed_at": self.crossed_at}  # fmt: skip
+                "steps": self.steps, "crossed_at": self.crossed_at, "crossed_by": self.crossed_by}  # fmt: skip
 
     def load_state_dict(self, state: dict) -> None:
         self.stat, self.attempts, self.failures = list(state["stat"]), list(state["attempts"]), list(state["failures"])
-        self.steps, self.crossed_at = state["steps"], state["crossed_at"]
+        self.steps, self.crossed_at, self.crossed_by = state["steps"], state["crossed_at"], state["crossed_by"]
+
+
+class DynamicsDetector:
+    """Per agent, a linear model of its observation's change from (observation, chosen action), and a CUSUM of
+    how far its error points against the action's predicted effect (see the module docstring)."""
+
+    def __init__(self, n_agents: int, threshold: float, slack: float = 0.5, rate: float = 0.01, ridge: float = 1e-2,
+                 settle: int = 500, refit_every: int = 20, window: int = 10_000):  # fmt: skip
+        self.n_agents, self.threshold, self.slack, self.rate, self.ridge = n_agents, threshold, slack, rate, ridge
+        self.refit_every, self.window = refit_every, window  # the scripts refit every this many episodes, on the latest
+        self.settle, self.since_fit = settle, 0  # after a fit, the level of z is learned for `settle` steps first
+        self.model = None  # (n_agents, obs_dim + act_dim + 1, obs_dim), set by fit()
+        self.noise = None  # (n_agents, obs_dim): the model's error variance per observation entry
+        self.mean, self.var = [0.0] * n_agents, [1.0] * n_agents
+        self.stat, self.steps, self.crossed_at, self.crossed_by = [0.0] * n_agents, 0, None, None
+
+    def scores(self, obs, actions, next_obs) -> np.ndarray:
+        """z = <u, u - (change - prediction without the action)> / |u| in the noise's metric, u the action's
+        predicted effect: about N(0, 1) while the leg moves as predicted, about |u| once its torque is gone.
+        Arrays (n_agents, N, .) -> (n_agents, N)."""
+        x = np.concatenate([obs, actions, np.ones(obs.shape[:-1] + (1,))], -1).astype(np.float64)
+        act_dim = actions.shape[-1]
+        effect = np.einsum("and,ade->ane", x[..., -act_dim - 1 : -1], self.model[:, -act_dim - 1 : -1])
+        error = (next_obs - obs) - np.einsum("and,ade->ane", x, self.model)  # the full model's error
+        scale = 1.0 / np.sqrt(self.noise)[:, None]
+        u, e = effect * scale, error * scale
+        return -(u * e).sum(-1) / (np.linalg.norm(u, axis=-1) + 1e-6)
+
+    def fit(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> None:
+        """Ridge regression per agent on transitions (n_agents, N, .); the reference level restarts."""
+        x = np.concatenate([obs, actions, np.ones(obs.shape[:-1] + (1,))], -1).astype(np.float64)
+        change = (next_obs - obs).astype(np.float64)
+        gram = np.einsum("and,ane->ade", x, x) + self.ridge * x.shape[1] * np.eye(x.shape[-1])
+        self.model = np.linalg.solve(gram, np.einsum("and,ane->ade", x, change))
+        self.noise = (change - np.einsum("and,ade->ane", x, self.model)).var(1) + 1e-6
+        self.mean, self.var, self.since_fit = [0.0] * self.n_agents, [1.0] * self.n_agents, 0
+
+    def step(self, obs, actions, next_obs) -> None:
+        self.steps += 1
+        if self.model is None:
+            return
+        self.since_fit += 1
+        rate = max(self.rate, 1.0 / self.since_fit)  # the plain mean and variance while settling
+        for i, z in enumerate(self.scores(obs[:, None], actions[:, None], next_obs[:, None])[:, 0].tolist()):
+            if self.since_fit > self.settle:
+                standard = min(max((z - self.mean[i]) / math.sqrt(self.var[i]), -3.0), 3.0)  # one odd step: no proof
+                self.stat[i] = max(0.0, self.stat[i] + standard - self.slack)
+                if self.crossed_at is None and self.stat[i] > self.threshold:
+                    self.crossed_at, self.crossed_by = self.steps, i
+            delta = z - self.mean[i]  # the level follows slow drifts (the policy changes what the legs do)
+            self.mean[i] += rate * delta
+            self.var[i] = (1 - rate) * (self.var[i] + rate * delta * delta)
+
+    def suspect(self) -> int:
+        """The agent with the largest statistic now."""
+        return max(range(self.n_agents), key=lambda i: self.stat[i])
+
+    def state_dict(self) -> dict:
+        fitted = self.model is not None
+        return {"model": self.model.tolist() if fitted else None, "noise": self.noise.tolist() if fitted else None,
+                "mean": list(self.mean), "var": list(self.var), "stat": list(self.stat), "steps": self.steps,
+                "crossed_at": self.crossed_at, "crossed_by": self.crossed_by, "since_fit": self.since_fit}  # fmt: skip
+
+    def load_state_dict(self, state: dict) -> None:
+        fitted = state["model"] is not None
+        self.since_fit = state["since_fit"]
+        self.model = np.array(state["model"]) if fitted else None
+        self.noise = np.array(state["noise"]) if fitted else None
+        self.mean, self.var, self.stat = list(state["mean"]), list(state["var"]), list(state["stat"])
+        self.steps, self.crossed_at, self.crossed_by = state["steps"], state["crossed_at"], state["crossed_by"]
 
 
 class ReturnDetector:
@@ -110,11 +191,12 @@ class Detector:
     """What a script holds: both signals, and the one alarm (at an episode's end) that its mode listens to."""
 
     def __init__(self, mode: str, agents: list[str], n_rows: int, n_cols: int, threshold: float,
-                 return_threshold: float):  # fmt: skip
+                 return_threshold: float, moves=None):  # fmt: skip
+        """The grid-world's MoveDetector by default; the Ant scripts pass a DynamicsDetector as `moves`."""
         if mode not in DETECTIONS[1:]:
             raise ValueError(f"unknown detection {mode!r}; choose one of {', '.join(DETECTIONS)}")
         self.mode, self.agents = mode, list(agents)
-        self.moves = MoveDetector(len(agents), n_rows, n_cols, threshold)
+        self.moves = moves if moves is not None else MoveDetector(len(agents), n_rows, n_cols, threshold)
         self.returns = ReturnDetector(return_threshold)
         self.alarm: dict | None = None
 
@@ -127,16 +209,20 @@ class Detector:
         if self.alarm is not None:
             return None
         self.returns.update(team_return)
-        suspect = self.moves.suspect()
-        fired = (self.moves.stat[suspect] > self.moves.threshold if self.mode == "behaviour"
-                 else self.returns.stat > self.returns.threshold)  # fmt: skip
+        suspect = self.moves.suspect() if self.moves.crossed_by is None else self.moves.crossed_by
+        fired = (
+            self.moves.crossed_at is not None
+            if self.mode == "behaviour"
+            else self.returns.stat > self.returns.threshold
+        )
         if not fired:
             return None
         self.alarm = {"episode": episode, "global_step": global_step, "agent": self.agents[suspect]}
         self.alarm["crossed_at_step"] = self.moves.crossed_at  # the env step the behaviour statistic crossed h
         self.alarm |= {"move_cusum": dict(zip(self.agents, [round(s, 3) for s in self.moves.stat], strict=True))}
-        self.alarm |= {"unexplained_failures": dict(zip(self.agents, self.moves.failures, strict=True))}
-        self.alarm |= {"clean_moves": dict(zip(self.agents, self.moves.attempts, strict=True))}
+        if isinstance(self.moves, MoveDetector):
+            self.alarm |= {"unexplained_failures": dict(zip(self.agents, self.moves.failures, strict=True))}
+            self.alarm |= {"clean_moves": dict(zip(self.agents, self.moves.attempts, strict=True))}
         self.alarm |= {"return_cusum": round(self.returns.stat, 3), "return_mean": round(self.returns.mean, 3)}
         return self.alarm
 

@@ -82,8 +82,10 @@ class Args:
     """the malfunction starts after this many training episodes"""
     malfunction_agent: str = "agent_1"
     """the agent whose leg fails [inferred]"""
-    malfunction_mode: Literal["zero", "lock"] = "zero"
+    malfunction_mode: Literal["zero", "lock", "weak", "noisy", "reversed"] = "zero"
     """zero: the leg's torques are zero (the authors' code); lock: its joints are held where they were"""
+    malfunction_strength: float | None = None
+    """weak: the torque factor in [0, 1] (default 0.25); noisy: the std of the noise added to it (default 0.5)"""
     eval_every: int = 1000
     """greedy evaluation every this many training episodes"""
     eval_episodes: int = 100
@@ -245,6 +247,10 @@ def check_args(args: Args, agents: list[str]) -> None:
     rules += [(min(args.learning_rate, args.actor_learning_rate, args.huber_delta) > 0, "--learning-rate, "
                "--actor-learning-rate and --huber-delta must be > 0"), (args.exploration_noise >= 0, "--exploration-noise must be >= 0")]  # fmt: skip
     rules += [(args.malfunction_agent in agents, f"--malfunction-agent must be one of {agents}")]
+    strength, mode = args.malfunction_strength, args.malfunction_mode
+    rules += [(strength is None or mode in ("weak", "noisy"), "--malfunction-strength applies to weak and noisy only"),
+              (strength is None or (0 <= strength <= 1 if mode == "weak" else strength > 0), "--malfunction-strength "
+               "must lie in [0, 1] for weak, be > 0 for noisy")]  # fmt: skip
     rules += [(args.checkpoint_every >= 0, "--checkpoint-every must be >= 0"), (args.run_name or not args.resume,
               "--resume needs --run-name"), (not args.track or importlib.util.find_spec("wandb"), "--track needs wandb (pip install wandb)")]  # fmt: skip
     for ok, message in rules:
@@ -447,8 +453,12 @@ if __name__ == "__main__":
             f.writelines(eval_rows[:eval_lines])  # rows written after the checkpoint are redone
         os.replace(eval_path + ".tmp", eval_path)
     if malfunction:  # the leg fails as it did before the checkpoint
-        env.set_malfunction(args.malfunction_agent, args.malfunction_mode, lock_angles=checkpoint["lock_angles"])
-        eval_env.set_malfunction(args.malfunction_agent, args.malfunction_mode, lock_angles=env.lock_angles)
+        env.set_malfunction(
+            args.malfunction_agent, args.malfunction_mode, checkpoint["lock_angles"], args.malfunction_strength
+        )
+        eval_env.set_malfunction(
+            args.malfunction_agent, args.malfunction_mode, env.lock_angles, args.malfunction_strength
+        )
     if not args.resume:
         config = asdict(args) | {"method": METHOD, "env_id": env_id, "agents": list(env.agents)}
         with open(os.path.join(run_dir, "config.json"), "w") as f:
@@ -540,8 +550,10 @@ if __name__ == "__main__":
         loop = dict(global_step=global_step, episode=episode, n_updates=n_updates, eval_lines=eval_lines,
                     wall_time_s=wall_time_s + time.time() - start_time, tests=tests, window=window)  # fmt: skip
         if episode == args.malfunction_episode:
-            env.set_malfunction(args.malfunction_agent, args.malfunction_mode)
-            eval_env.set_malfunction(args.malfunction_agent, args.malfunction_mode, lock_angles=env.lock_angles)
+            env.set_malfunction(args.malfunction_agent, args.malfunction_mode, strength=args.malfunction_strength)
+            eval_env.set_malfunction(
+                args.malfunction_agent, args.malfunction_mode, env.lock_angles, args.malfunction_strength
+            )
             malfunction = True  # nothing else changes: MADDPG adapts from the reward alone
         stopping = bool(STOP) and episode < args.total_episodes
         if stopping or (args.checkpoint_every and episode % args.checkpoint_every == 0 and episode < args.total_episodes):  # fmt: skip

@@ -96,3 +96,71 @@ def test_a_script_with_detection_names_green_and_reacts_to_its_alarm(tmp_path):
     eps = {r["episode"]: r["epsilon"] for r in rows if r["kind"] == "eval"}
     assert eps[30] == pytest.approx(0.05) and eps[40] > 0.5  # epsilon was reset at the alarm (episode 31-35)
     assert "episode 3" in proc.stdout and "green malfunctions" in proc.stdout
+
+
+def test_dynamics_detector_pins_the_leg_whose_torque_stopped_mattering():
+    """Synthetic legs (experimental detector, not wired into the Ant scripts yet): each observation changes by
+    B_i a_i plus noise; agent 1's torque then stops acting."""
+    rng = np.random.default_rng(0)
+    n, obs_dim, act_dim = 3, 4, 2
+    gains = rng.normal(size=(n, act_dim, obs_dim))
+
+    def transitions(steps, failed=None):
+        obs, actions = rng.normal(size=(n, steps, obs_dim)), rng.uniform(-1, 1, (n, steps, act_dim))
+        executed = actions.copy()
+        if failed is not None:
+            executed[failed] = 0.0
+        change = np.einsum("nsk,nke->nse", executed, gains) + 0.1 * rng.normal(size=(n, steps, obs_dim))
+        return obs, actions, obs + change
+
+    detector = detection.DynamicsDetector(n, threshold=20.0, settle=100)
+    detector.fit(*transitions(2000))
+    for o, a, o2 in zip(*(x.transpose(1, 0, 2) for x in transitions(600)), strict=True):
+        detector.step(o, a, o2)
+    assert detector.crossed_at is None and max(detector.stat) < 20  # healthy: no alarm in 500 active steps
+    for o, a, o2 in zip(*(x.transpose(1, 0, 2) for x in transitions(50, failed=1)), strict=True):
+        detector.step(o, a, o2)
+    assert detector.crossed_by == 1 and detector.crossed_at <= 610
+    restored = detection.DynamicsDetector(n, threshold=20.0)
+    restored.load_state_dict(json.loads(json.dumps(detector.state_dict())))
+    assert restored.state_dict() == detector.state_dict()
+
+
+@pytest.mark.parametrize(
+    "argv,message",
+    [
+        (["--malfunction-mode", "weak", "--malfunction-strength", "2"], "must lie in [0, 1] for weak"),
+        (["--malfunction-strength", "0.5"], "--malfunction-strength applies to weak and noisy only"),
+    ],
+)
+@pytest.mark.parametrize("script", ["iqf_mqf_ca.py", "maddpg.py"])
+def test_bad_malfunction_options_are_one_line_errors(run_main, tmp_path, script, argv, message):
+    code, err = run_main(script, tmp_path, *argv)
+    last = err.strip().splitlines()[-1]
+    assert code == 2 and last.startswith("error: ") and message in last and not (tmp_path / "runs").exists()
+
+
+@pytest.mark.parametrize("script", ["idqn.py", "vdn_ca.py"])
+def test_bad_detection_is_a_one_line_error(run_main, tmp_path, script):
+    code, err = run_main(script, tmp_path, "--detection", "psychic")
+    assert code == 2 and "invalid choice 'psychic' for argument '--detection'" in err.strip().splitlines()[-1]
+
+
+@pytest.mark.parametrize("script", ["idqn.py", "vdn_ca.py", "iqf_mqf_ca.py", "maddpg.py"])
+def test_help_lists_the_detection_and_malfunction_options(script):
+    out = subprocess.run([sys.executable, os.path.join(REPO, script), "--help"], capture_output=True, text=True,
+                         timeout=120).stdout  # fmt: skip
+    assert "--malfunction-mode" in out
+    assert ("--detection {oracle,behaviour,return}" in out) == (script in ("idqn.py", "vdn_ca.py"))
+
+
+@pytest.mark.parametrize("mode", ["weak", "noisy", "reversed"])
+def test_the_ant_scripts_run_the_new_leg_malfunctions(tmp_path, mode):
+    tiny = ["--algo", "mqf", "--total-episodes", "4", "--malfunction-episode", "2", "--eval-every", "4"]
+    tiny += ["--eval-episodes", "1", "--test-episodes", "1", "--max-episode-steps", "20", "--learning-starts", "30"]
+    tiny += ["--batch-size", "16", "--buffer-size", "500", "--n-action-samples", "16", "--checkpoint-every", "0"]
+    proc = subprocess.run([sys.executable, os.path.join(REPO, "iqf_mqf_ca.py"), *tiny, "--malfunction-mode", mode,
+                           "--run-name", "m"], cwd=tmp_path, capture_output=True, text=True, timeout=600)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    summary = json.loads((tmp_path / "runs" / "m" / "summary.json").read_text())
+    assert summary["after"]["phase"] == "after" and math.isfinite(summary["after"]["team_return"])
