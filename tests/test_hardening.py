@@ -176,3 +176,16 @@ def test_a_bare_resume_continues_with_the_saved_options_and_refuses_other_ones(t
     other = run("--resume", "--run-name", "x", "--seed", "4", "--gamma", "0.5", "--log-every", "7")
     last = other.stderr.strip().splitlines()[-1]
     assert other.returncode == 2 and "other options: --gamma 0.5 (saved: 0.99), --seed 4 (saved: 3)" in last
+
+
+@pytest.mark.parametrize("content,message", [(b"garbage", "cannot read"), (None, "was not written by one of")])
+def test_replay_refuses_what_is_not_a_model_of_the_four_scripts(tmp_path, content, message):
+    path = tmp_path / "model.pt"
+    if content is None:
+        torch.save({"script": "other.py", "format": 3}, path)
+    else:
+        path.write_bytes(content)
+    proc = subprocess.run([sys.executable, str(ROOT / "tools" / "replay.py"), str(path)], capture_output=True,
+                          text=True, timeout=120)  # fmt: skip
+    assert proc.returncode == 2 and proc.stderr.startswith("error: ") and message in proc.stderr
+    assert proc.stderr.count("\n") == 1
