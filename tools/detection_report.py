@@ -19,7 +19,7 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from tools.report import wilson  # noqa: E402
+from tools.report import md_table, wilson  # noqa: E402
 
 
 def read_run(run_dir: str) -> dict | None:
@@ -65,10 +65,9 @@ def summarize(runs: list[dict]) -> list[dict]:
 
 
 def table(rows: list[dict]) -> str:
+    """A markdown table of dict rows (the keys of the first one), floats to one decimal."""
     keys = list(rows[0])
-    lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
-    fmt = lambda v: f"{v:.1f}" if isinstance(v, float) else str(v)  # noqa: E731
-    return "\n".join(lines + ["| " + " | ".join(fmt(r.get(k)) for k in keys) + " |" for r in rows])
+    return md_table(keys, [[f"{v:.1f}" if isinstance(v := r.get(k), float) else v for k in keys] for r in rows])
 
 
 if __name__ == "__main__":
