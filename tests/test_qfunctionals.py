@@ -395,6 +395,19 @@ def test_branching_mqf_and_ca_mqf_from_one_checkpoint_equals_the_full_runs(ca_ru
     assert branched["before"] == full["before"] and branched["after"] == full["after"]
 
 
+def test_a_branch_may_change_the_stabilisers_after_the_malfunction(tmp_path):
+    """--max-grad-norm / --target-value act from the branch point on: the same healthy rows, another after-phase."""
+    run(tmp_path, "--algo", "mqf", "--run-name", "mqf", "--malfunction-checkpoint", *TINY, "--train-frequency", "1")
+    branch = ["--branch-from", "runs/mqf/malfunction.pt", *TINY, "--train-frequency", "1"]
+    run(tmp_path, "--algo", "mqf", "--run-name", "top", *branch, "--target-value", "top-mean", "--max-grad-norm", "0.1")
+    full, top = read_rows(tmp_path / "runs" / "mqf"), read_rows(tmp_path / "runs" / "top")
+    before = [r for r in full if r["phase"] == "before"]
+    assert before and [r for r in top if r["phase"] == "before"] == before
+    assert [r for r in top if r["phase"] == "after"] != [r for r in full if r["phase"] == "after"]
+    config = json.loads((tmp_path / "runs" / "top" / "config.json").read_text())
+    assert config["target_value"] == "top-mean" and config["max_grad_norm"] == 0.1
+
+
 def test_bad_branches_are_refused_and_write_nothing(ca_run, run_main, tmp_path):
     shutil.copytree(ca_run / "runs", tmp_path / "runs")
     later = str(tmp_path / "runs" / "a" / "checkpoint.pt")  # episode 4, after the malfunction at 3
