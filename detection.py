@@ -11,9 +11,10 @@ Two signals:
 
 * behaviour (``MoveDetector``): a move into a cell that is free at the start of the step (inside the grid,
   nobody there) takes a healthy agent into that cell, unless another agent claims the same cell (a move or a
-  push into it; such a step is *explained* and not counted). An unexplained failure (the agent stays, or ends
-  elsewhere) is evidence of a malfunction, of any of the grid-world's modes: an immobile agent stays, a
-  reversed one goes the other way, a random one mostly does something else. Per agent, a Bernoulli CUSUM
+  push into it), or an agent already named as failed is within two cells of it (its chosen action says
+  nothing about where it really goes); such a step is *explained* and not counted. An unexplained failure
+  (the agent stays, or ends elsewhere) is evidence of a malfunction, of any of the grid-world's modes: an
+  immobile agent stays, a reversed one goes the other way, a random one mostly does something else. Per agent, a Bernoulli CUSUM
   (Page, 1954) accumulates the log-likelihood ratio of "fails with probability p1" against "with p0":
       S_i <- max(0, S_i + log(p1 / p0))            after an unexplained failure,
       S_i <- max(0, S_i + log((1 - p1) / (1 - p0))) after a move that did what it should,
@@ -51,6 +52,7 @@ class MoveDetector:
         self.fail_llr, self.ok_llr = math.log(p1 / p0), math.log((1 - p1) / (1 - p0))
         self.stat, self.attempts, self.failures = [0.0] * n_agents, [0] * n_agents, [0] * n_agents
         self.steps, self.crossed_at, self.crossed_by = 0, None, None  # steps seen; when and who first crossed h
+        self.ignored: list[int] = []  # agents already named: no longer watched
 
     def cells(self, obs_row) -> list[tuple[int, int]]:
         """The agents' (row, col) from an observation row (positions scaled to [0, 1], agents in order)."""
@@ -69,11 +71,13 @@ class MoveDetector:
         for i, ((r, c), (dr, dc)) in enumerate(zip(before, moves, strict=True)):
             target = (r + dr, c + dc)
             free = (dr, dc) != (0, 0) and 0 <= target[0] < self.n_rows and 0 <= target[1] < self.n_cols
-            if not free or target in occupied:
+            if not free or target in occupied or i in self.ignored:
                 continue  # idle, off the grid or a push: no clean expectation
             others = [j for j in range(self.n_agents) if j != i and moves[j] != (0, 0)]
             if any(claims[j] == target or pushes[j] == target for j in others):
                 continue  # a contested cell: failing there is explained
+            if any(abs(before[j][0] - target[0]) + abs(before[j][1] - target[1]) <= 2 for j in self.ignored):
+                continue  # a named agent's real move (or push) may have taken the cell: its action says nothing
             failed = after[i] != target
             self.attempts[i] += 1
             self.failures[i] += failed
@@ -82,16 +86,23 @@ class MoveDetector:
                 self.crossed_at, self.crossed_by = self.steps, i
 
     def suspect(self) -> int:
-        """The agent with the largest statistic now."""
-        return max(range(self.n_agents), key=lambda i: self.stat[i])
+        """The watched agent with the largest statistic now."""
+        return max((i for i in range(self.n_agents) if i not in self.ignored), key=lambda i: self.stat[i])
+
+    def forget(self, agent: int) -> None:
+        """Stop watching ``agent`` (the team has named it) and wait for the next agent to cross h."""
+        self.ignored.append(agent)
+        self.stat[agent], self.crossed_at, self.crossed_by = 0.0, None, None
 
     def state_dict(self) -> dict:
         return {"stat": list(self.stat), "attempts": list(self.attempts), "failures": list(self.failures),
-                "steps": self.steps, "crossed_at": self.crossed_at, "crossed_by": self.crossed_by}  # fmt: skip
+                "steps": self.steps, "crossed_at": self.crossed_at, "crossed_by": self.crossed_by,
+                "ignored": list(self.ignored)}  # fmt: skip
 
     def load_state_dict(self, state: dict) -> None:
         self.stat, self.attempts, self.failures = list(state["stat"]), list(state["attempts"]), list(state["failures"])
         self.steps, self.crossed_at, self.crossed_by = state["steps"], state["crossed_at"], state["crossed_by"]
+        self.ignored = list(state.get("ignored", []))
 
 
 class DynamicsDetector:
@@ -107,6 +118,7 @@ class DynamicsDetector:
         self.noise = None  # (n_agents, obs_dim): the model's error variance per observation entry
         self.mean, self.var = [0.0] * n_agents, [1.0] * n_agents
         self.stat, self.steps, self.crossed_at, self.crossed_by = [0.0] * n_agents, 0, None, None
+        self.ignored: list[int] = []  # agents already named: no longer watched
 
     def scores(self, obs, actions, next_obs) -> np.ndarray:
         """z = <u, u - (change - prediction without the action)> / |u| in the noise's metric, u the action's
@@ -136,7 +148,7 @@ class DynamicsDetector:
         self.since_fit += 1
         rate = max(self.rate, 1.0 / self.since_fit)  # the plain mean and variance while settling
         for i, z in enumerate(self.scores(obs[:, None], actions[:, None], next_obs[:, None])[:, 0].tolist()):
-            if self.since_fit > self.settle:
+            if self.since_fit > self.settle and i not in self.ignored:
                 standard = min(max((z - self.mean[i]) / math.sqrt(self.var[i]), -3.0), 3.0)  # one odd step: no proof
                 self.stat[i] = max(0.0, self.stat[i] + standard - self.slack)
                 if self.crossed_at is None and self.stat[i] > self.threshold:
@@ -145,15 +157,14 @@ class DynamicsDetector:
             self.mean[i] += rate * delta
             self.var[i] = (1 - rate) * (self.var[i] + rate * delta * delta)
 
-    def suspect(self) -> int:
-        """The agent with the largest statistic now."""
-        return max(range(self.n_agents), key=lambda i: self.stat[i])
+    suspect, forget = MoveDetector.suspect, MoveDetector.forget
 
     def state_dict(self) -> dict:
         fitted = self.model is not None
         return {"model": self.model.tolist() if fitted else None, "noise": self.noise.tolist() if fitted else None,
                 "mean": list(self.mean), "var": list(self.var), "stat": list(self.stat), "steps": self.steps,
-                "crossed_at": self.crossed_at, "crossed_by": self.crossed_by, "since_fit": self.since_fit}  # fmt: skip
+                "crossed_at": self.crossed_at, "crossed_by": self.crossed_by, "since_fit": self.since_fit,
+                "ignored": list(self.ignored)}  # fmt: skip
 
     def load_state_dict(self, state: dict) -> None:
         fitted = state["model"] is not None
@@ -162,6 +173,7 @@ class DynamicsDetector:
         self.noise = np.array(state["noise"]) if fitted else None
         self.mean, self.var, self.stat = list(state["mean"]), list(state["var"]), list(state["stat"])
         self.steps, self.crossed_at, self.crossed_by = state["steps"], state["crossed_at"], state["crossed_by"]
+        self.ignored = list(state.get("ignored", []))
 
 
 class ReturnDetector:
@@ -205,8 +217,8 @@ class Detector:
             self.moves.step(obs, actions, next_obs)
 
     def episode_end(self, team_return: float, episode: int, global_step: int) -> dict | None:
-        """The alarm, once: the episode and step it fired at, the agent it names and the evidence."""
-        if self.alarm is not None:
+        """The alarm, once until ``rearm()``: the episode and step it fired at, the agent it names, the evidence."""
+        if self.alarm is not None or len(self.moves.ignored) == len(self.agents):
             return None
         self.returns.update(team_return)
         suspect = self.moves.suspect() if self.moves.crossed_by is None else self.moves.crossed_by
@@ -225,6 +237,12 @@ class Detector:
             self.alarm |= {"clean_moves": dict(zip(self.agents, self.moves.attempts, strict=True))}
         self.alarm |= {"return_cusum": round(self.returns.stat, 3), "return_mean": round(self.returns.mean, 3)}
         return self.alarm
+
+    def rearm(self) -> None:
+        """After an alarm, watch the agents not yet named for the next failure; the return detector learns
+        the team return's new level afresh (its drop at the first failure is not a second one)."""
+        self.moves.forget(self.agents.index(self.alarm["agent"]))
+        self.returns, self.alarm = ReturnDetector(self.returns.threshold), None
 
     def state_dict(self) -> dict:
         return {"moves": self.moves.state_dict(), "returns": self.returns.state_dict(), "alarm": self.alarm}

@@ -21,7 +21,7 @@ Grid-world rules (README "The grid-world" has the full text and a picture):
 * Observation (the same for every agent, and ``state()``): each agent's (row, col) scaled to [0, 1], in
   ``possible_agents`` order, then one consumed flag per resource (row-major order).
 * ``set_malfunction(agent)`` replaces that agent's action by idle from then on (it can still be pushed);
-  it persists across ``reset()`` until ``set_malfunction(None)``.
+  it persists across ``reset()`` until ``set_malfunction(None)``; ``set_malfunction([a, b])`` fails both.
 
 The training scripts use the dict-free fast path ``reset_array``/``step_array``; the PettingZoo API wraps
 the same core, so both give identical results.
@@ -36,6 +36,7 @@ import numbers
 import os
 import types
 import warnings
+from collections.abc import Sequence
 
 # MuJoCo picks its GL backend at import time; offscreen EGL works headless (set before anything imports it).
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -159,7 +160,7 @@ class GridWorld(ParallelEnv):
         self.observation_spaces = {a: box for a in self.possible_agents}
         self.action_spaces = {a: spaces.Discrete(len(ACTION_NAMES)) for a in self.possible_agents}
         self.state_space = spaces.Box(0.0, 1.0, shape=(self.obs_dim,), dtype=np.float32)
-        self._malfunctioning = -1
+        self._failed: tuple[int, ...] = ()  # indices of the malfunctioning agents, in the order they failed
         self.malfunction_mode = "immobile"
         self.np_random, _ = seeding.np_random(None)
         self._reset_core()
@@ -173,21 +174,27 @@ class GridWorld(ParallelEnv):
 
     @property
     def malfunctioning(self) -> str | None:
-        return None if self._malfunctioning < 0 else self.possible_agents[self._malfunctioning]
+        """The (first) malfunctioning agent, or None; ``failed`` lists them all."""
+        return self.possible_agents[self._failed[0]] if self._failed else None
 
-    def set_malfunction(self, agent: str | None, mode: str = "immobile") -> None:
-        """From now on (across resets) ``agent`` malfunctions; None clears it. Modes (GRID_MALFUNCTIONS):
-        immobile, it acts idle whatever it chooses (the paper's; it can be pushed); random, its action is
-        replaced by a uniformly random one (from the env's np_random); reversed, up/down and left/right swap.
-        """
+    @property
+    def failed(self) -> tuple[str, ...]:
+        return tuple(self.possible_agents[i] for i in self._failed)
+
+    def set_malfunction(self, agent: str | Sequence[str] | None, mode: str = "immobile") -> None:
+        """From now on (across resets) ``agent`` malfunctions (a sequence: each of them); None clears it.
+        Modes (GRID_MALFUNCTIONS): immobile, it acts idle whatever it chooses (the paper's; it can be pushed);
+        random, its action is replaced by a uniformly random one (from the env's np_random); reversed,
+        up/down and left/right swap."""
         if mode not in GRID_MALFUNCTIONS:
             raise ValueError(f"unknown malfunction mode {mode!r}; choose one of {', '.join(GRID_MALFUNCTIONS)}")
-        if agent is None:
-            self._malfunctioning = -1
-        elif agent in self.possible_agents:
-            self._malfunctioning = self.possible_agents.index(agent)
-        else:
-            raise ValueError(f"unknown agent {agent!r} (agents: {', '.join(self.possible_agents)})")
+        agents = [agent] if isinstance(agent, str) else list(agent or [])
+        for a in agents:
+            if a not in self.possible_agents:
+                raise ValueError(f"unknown agent {a!r} (agents: {', '.join(self.possible_agents)})")
+        if len(set(agents)) != len(agents):
+            raise ValueError(f"an agent can malfunction only once, got {agents}")
+        self._failed = tuple(self.possible_agents.index(a) for a in agents)
         self.malfunction_mode = mode
 
     # ----- core (shared by both APIs) -----
@@ -219,8 +226,8 @@ class GridWorld(ParallelEnv):
         acts = list(map(_ACTION_INDEX.get, actions))
         if None in acts:
             raise ValueError(f"actions must be integers in 0..{len(ACTION_NAMES) - 1}, got {list(actions)}")
-        if self._malfunctioning >= 0:
-            m, mode = self._malfunctioning, self.malfunction_mode
+        mode = self.malfunction_mode
+        for m in self._failed:
             acts[m] = IDLE if mode == "immobile" else REVERSED[acts[m]] if mode == "reversed" else int(
                 self.np_random.integers(len(ACTION_NAMES)))  # fmt: skip
         pos, occupant, nxt = self._pos, self._occupant, self._next
@@ -352,10 +359,10 @@ class GridWorld(ParallelEnv):
             grid[r][c] = "x" if self._consumed[k] else "*"
         for i, cell in enumerate(self._pos):
             r, c = divmod(cell, self.n_cols)
-            grid[r][c] = self._letters[i].upper() if i == self._malfunctioning else self._letters[i]
+            grid[r][c] = self._letters[i].upper() if i in self._failed else self._letters[i]
         header = f"step {self._t}/{self.max_steps}, resources left {self._left}"
-        if self.malfunctioning:
-            header += f", malfunctioning: {self.malfunctioning}"
+        if self._failed:
+            header += f", malfunctioning: {', '.join(self.failed)}"
         return "\n".join([header] + [" ".join(row) for row in grid])
 
     def _render_rgb(self, cell: int = 32) -> np.ndarray:
@@ -380,7 +387,7 @@ class GridWorld(ParallelEnv):
             r, c = divmod(pos, self.n_cols)
             patch = img[r * cell : (r + 1) * cell, c * cell : (c + 1) * cell]
             patch[inset : cell - inset, inset : cell - inset] = AGENT_COLOURS[self.possible_agents[i]]
-            if i == self._malfunctioning:
+            if i in self._failed:
                 patch[cross] = 0
         return img
 
@@ -411,11 +418,37 @@ gridworld_env = _aec(gridworld_parallel_env)
 gridworld_v0 = types.SimpleNamespace(parallel_env=gridworld_parallel_env, env=gridworld_env)
 
 
-def greedy_episode(env: GridWorld, act, frames: list | None = None):
+def malfunction_schedule(agent: str, episode: int, later: Sequence[str], agents: Sequence[str],
+                         total_episodes: int) -> list[tuple[int, str | None]]:  # fmt: skip
+    """The scripts' failures in time order, [(episode, agent), ...]: ``agent`` ('none': nobody) at
+    ``episode``, then each ``AGENT@EPISODE`` of ``later`` (e.g. ``blue@12000``). Raises ValueError naming a
+    bad item, an agent failing twice, episodes out of order, or a failure at or beyond ``total_episodes``."""
+    schedule = [(episode, None if agent == "none" else agent)]
+    for item in later:
+        name, sep, at = item.partition("@")
+        if not sep or not at.strip().isdigit():
+            raise ValueError(f"--later-malfunctions {item!r}: expected AGENT@EPISODE, e.g. blue@12000")
+        if name not in agents:
+            raise ValueError(f"--later-malfunctions {item!r}: unknown agent {name!r} (agents: {', '.join(agents)})")
+        schedule.append((int(at), name))
+    if len(schedule) > 1 and schedule[0][1] is None:
+        raise ValueError("--later-malfunctions needs a --malfunction-agent (not none) to fail first")
+    names, episodes = [a for _, a in schedule], [e for e, _ in schedule]
+    if len(set(names)) != len(names):
+        raise ValueError(f"an agent can malfunction only once, got {', '.join(map(str, names))}")
+    if episodes != sorted(set(episodes)):
+        raise ValueError(f"the malfunctions must come one after another, got episodes {episodes}")
+    if episodes[-1] >= total_episodes:
+        raise ValueError(f"a malfunction at episode {episodes[-1]} is not below --total-episodes {total_episodes}")
+    return schedule
+
+
+def greedy_episode(env: GridWorld, act, frames: list | None = None, seed: int | None = None):
     """One episode of the policy ``act`` ((n_agents, obs_dim) array -> actions) on the fast path; the
-    grid-world and a greedy policy are deterministic, so one episode is the exact test. Returns each agent's
-    episode reward, the episode length and which agents consumed a resource; ``frames`` collects renders."""
-    obs = env.reset_array()
+    grid-world and a greedy policy are deterministic (but for a random-mode malfunction, whose draws ``seed``
+    fixes), so one episode is the exact test. Returns each agent's episode reward, the episode length and
+    which agents consumed a resource; ``frames`` collects renders."""
+    obs = env.reset_array(seed)
     returns, consumed, length = np.zeros(env.n_agents), np.zeros(env.n_agents, bool), 0
     if frames is not None:
         frames.append(env.render())

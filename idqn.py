@@ -74,6 +74,8 @@ class Args:
     """the malfunction happens after this many training episodes [inferred]"""
     malfunction_mode: Literal["immobile", "random", "reversed"] = "immobile"
     """immobile: it acts idle (the paper's; it can be pushed); random: a random action; reversed: moves swapped"""
+    later_malfunctions: tuple[str, ...] = ()
+    """more failures after the first, AGENT@EPISODE each (e.g. blue@12000): that agent fails too, same mode"""
     detection: Literal["oracle", "behaviour", "return"] = "oracle"
     """who tells the team: oracle (the schedule, the paper's assumption) or detection.py from what the team
     observes: behaviour (moves that do not do what they should) or return (a drop of the team return)"""
@@ -118,7 +120,7 @@ class Args:
 
 
 # EXPERIMENT SHELL: command line, run folder, checkpoints; the same in all four scripts (a reader may skip it).
-SCRIPT, CHECKPOINT_FORMAT = os.path.basename(__file__), 3  # a checkpoint of another script or format is refused
+SCRIPT, CHECKPOINT_FORMAT = os.path.basename(__file__), 4  # a checkpoint of another script or format is refused
 RESUMABLE = {"resume", "run_name", "total_episodes", "checkpoint_every", "keep_checkpoint", "log_every", "save_model"}
 RESUMABLE |= {"track", "wandb_project_name", "wandb_entity", "cuda", "torch_threads"}  # may change on resume
 PACKAGES = ("torch", "numpy", "tyro", "gymnasium", "pettingzoo", "mujoco", "gymnasium-robotics")
@@ -333,7 +335,8 @@ if __name__ == "__main__":
         env, eval_env = make_env(args), make_env(args)
         agents = env.possible_agents
         check_args(args, agents)
-        malfunctioning = None if args.malfunction_agent == "none" else args.malfunction_agent
+        schedule = envs.malfunction_schedule(args.malfunction_agent, args.malfunction_episode,
+                                             args.later_malfunctions, agents, args.total_episodes)  # fmt: skip
         # ALGO LOGIC: no relational graph; each agent has its own reward
         method, algo_config = "IDQN", {}
         detector = None if args.detection == "oracle" else detection.Detector(args.detection, agents, env.n_rows,
@@ -349,7 +352,6 @@ if __name__ == "__main__":
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-    env.reset_array(seed=args.seed)  # seeds env.np_random (the grid-world itself is deterministic)
     n_agents, obs_dim, n_actions = env.n_agents, env.obs_dim, env.action_space(agents[0]).n
     q_network = BatchedQNetwork(n_agents, obs_dim, n_actions, args.hidden_size).to(device)
     target_network = BatchedQNetwork(n_agents, obs_dim, n_actions, args.hidden_size).to(device)
@@ -361,7 +363,7 @@ if __name__ == "__main__":
     # TRY NOT TO MODIFY: the loop state; a checkpoint holds all of it, so that a resumed run continues exactly.
     episode, global_step, n_updates, eval_lines, wall_time_s, malfunction, tests = 0, 0, 0, 0, 0.0, False, {}
     window, epsilon_origin = [[0.0] * n_agents, 0, 0.0], 0  # training returns, episodes and loss since the last row
-    reacted, named = False, malfunctioning  # whether the team has reacted (oracle: at the malfunction) and to whom
+    failed, named = [], []  # who has failed (the world) and whom the team has reacted to (told, or by its alarms)
     if checkpoint is None:
         config = asdict(args) | {"method": method, "env_id": "gridworld", "agents": agents, "script": SCRIPT}
         with open(os.path.join(run_dir, "config.json"), "w") as f:
@@ -372,7 +374,7 @@ if __name__ == "__main__":
         episode, global_step, n_updates, eval_lines, wall_time_s, malfunction, tests, window, epsilon_origin = (
             loop[k] for k in ("episode", "global_step", "n_updates", "eval_lines", "wall_time_s", "malfunction",
                               "tests", "window", "epsilon_origin"))  # fmt: skip
-        reacted, named = loop.get("reacted", malfunction), loop.get("named", malfunctioning)
+        failed, named = loop["failed"], loop["named"]
         if detector is not None:
             detector.load_state_dict(loop["detector"])
         with open(eval_path) as f:
@@ -382,8 +384,8 @@ if __name__ == "__main__":
         os.replace(eval_path + ".tmp", eval_path)
     window_returns, window_episodes, window_loss = np.array(window[0]), window[1], window[2]
     phase = ("before", "after")[malfunction]
-    env.set_malfunction(malfunctioning if malfunction else None, args.malfunction_mode)
-    eval_env.set_malfunction(malfunctioning if malfunction else None, args.malfunction_mode)
+    env.set_malfunction(failed, args.malfunction_mode)
+    eval_env.set_malfunction(failed, args.malfunction_mode)
     if args.track:
         import wandb
 
@@ -394,7 +396,7 @@ if __name__ == "__main__":
     start_time, start_step, start_episode, last_team_return = time.time(), global_step, episode, float("nan")
     while episode < args.total_episodes:
         epsilon = linear_schedule(args.start_e, args.end_e, args.exploration_episodes, episode - epsilon_origin)
-        obs = env.reset_array()
+        obs = env.reset_array(seed=envs.episode_seed(args.seed, 0, episode))  # random-mode draws resume exactly
         episode_returns = np.zeros(n_agents)
         while True:
             explore = rng.random(n_agents) < epsilon
@@ -405,7 +407,7 @@ if __name__ == "__main__":
             # All resources consumed is terminal; the time limit is not, unless --no-bootstrap-truncated.
             done = terminated or (truncated and not args.bootstrap_truncated)
             memory.add(obs=obs, actions=actions, rewards=rewards, next_obs=next_obs, dones=done)
-            if detector is not None and not reacted:
+            if detector is not None:
                 detector.step(obs, actions, next_obs)
             obs, episode_returns, global_step = next_obs, episode_returns + rewards, global_step + 1
             if terminated or truncated:
@@ -434,9 +436,10 @@ if __name__ == "__main__":
         # TRY NOT TO MODIFY: greedy rows ("eval" every eval_every episodes, "test" before the malfunction and at the
         # end), the malfunction, logging and checkpoints.
         kinds = ["eval"] * (episode % args.eval_every == 0)
-        kinds += ["test"] * (episode in (args.malfunction_episode, args.total_episodes))
+        kinds += ["test"] * (episode in (*[e for e, _ in schedule], args.total_episodes))
         if kinds:
-            returns, length, consumed = envs.greedy_episode(eval_env, lambda o: greedy_actions(q_network, o, device))
+            returns, length, consumed = envs.greedy_episode(eval_env, lambda o: greedy_actions(q_network, o, device),
+                                                             seed=envs.episode_seed(args.seed, 1, episode))  # fmt: skip
             train, returns = (
                 dict(zip(agents, (window_returns / window_episodes).tolist(), strict=True)),
                 returns.tolist(),
@@ -460,24 +463,24 @@ if __name__ == "__main__":
             window_returns, window_episodes, window_loss = np.zeros(n_agents), 0, 0.0
             last_team_return = row["team_return"]
 
-        if episode == args.malfunction_episode:  # the world: the agent breaks down
-            malfunction, phase = True, "after"
-            env.set_malfunction(malfunctioning, args.malfunction_mode)
-            eval_env.set_malfunction(malfunctioning, args.malfunction_mode)
-        alarm = (
-            None
-            if detector is None or reacted
-            else detector.episode_end(float(episode_returns.sum()), episode, global_step)
-        )
-        if not reacted and (alarm or (detector is None and malfunction)):  # the team is told, or finds out
-            reacted, epsilon_origin = True, episode if args.reset_epsilon else epsilon_origin
+        for at, agent in schedule:  # the world: an agent breaks down
+            if episode == at:
+                malfunction, phase = True, "after"
+                failed += [agent] if agent else []  # --malfunction-agent none: nobody
+                env.set_malfunction(failed, args.malfunction_mode)
+                eval_env.set_malfunction(failed, args.malfunction_mode)
+        alarm = None if detector is None else detector.episode_end(float(episode_returns.sum()), episode, global_step)
+        told = detector is None and len(named) < len(schedule) and episode == schedule[len(named)][0]
+        if alarm or told:  # the team is told, or finds out
+            named.append(alarm["agent"] if alarm else schedule[len(named)][1])
+            epsilon_origin = episode if args.reset_epsilon else epsilon_origin
             if alarm:
-                named = alarm["agent"]
                 with open(eval_path, "a") as f:
                     f.write(json.dumps({"kind": "alarm", "phase": phase} | alarm) + "\n")
                 eval_lines += 1
                 writer.add_scalar("detection/alarm_episode", episode, global_step)
-            print(f"episode {episode}: {named} malfunctions, epsilon reset: {args.reset_epsilon}")  # fmt: skip
+                detector.rearm()  # and go on watching the others
+            print(f"episode {episode}: {named[-1]} malfunctions, epsilon reset: {args.reset_epsilon}")  # fmt: skip
         if episode % args.log_every == 0 or episode == args.total_episodes:
             elapsed = time.time() - start_time
             rate = (episode - start_episode) / elapsed
@@ -489,7 +492,7 @@ if __name__ == "__main__":
             window = [window_returns.tolist(), window_episodes, window_loss]
             loop = dict(episode=episode, global_step=global_step, n_updates=n_updates, eval_lines=eval_lines, tests=tests,
                         wall_time_s=wall_time_s + time.time() - start_time, malfunction=malfunction, window=window,
-                        epsilon_origin=epsilon_origin, reacted=reacted, named=named)  # fmt: skip
+                        epsilon_origin=epsilon_origin, failed=failed, named=named)  # fmt: skip
             loop |= {"detector": detector.state_dict()} if detector is not None else {}
             save_checkpoint(checkpoint_path, training_state(args, nets, optimizers, memory, rng, **loop))
         if stopping:

@@ -180,7 +180,10 @@ def graph_sequence(spec: str, agents: Sequence[str], failures: Sequence[str]) ->
     """The graphs of a run with several malfunctions, one after another: [healthy, after failures[0],
     after failures[0] and [1], ...]. The presets that depend on the failed agent compose over the set
     (drop_malfunctioning drops the others' edges into every failed agent; help_malfunctioning adds edges
-    into each); green_priority, vdn and custom graphs switch once, to their after-graph."""
+    into each); green_priority, vdn and custom graphs switch once, to their after-graph. No failures (a run
+    whose malfunction hits nobody): the (before, after) pair of graph_pair for nobody."""
+    if not failures:
+        return list(graph_pair(spec, agents, None))
     if len(set(failures)) != len(failures):
         raise ValueError(f"an agent can fail only once, got {list(failures)}")
     graphs = [graph_pair(spec, agents, failures[:1] or None)[0]]

@@ -164,3 +164,103 @@ def test_the_ant_scripts_run_the_new_leg_malfunctions(tmp_path, mode):
     assert proc.returncode == 0, proc.stderr[-2000:]
     summary = json.loads((tmp_path / "runs" / "m" / "summary.json").read_text())
     assert summary["after"]["phase"] == "after" and math.isfinite(summary["after"]["team_return"])
+
+
+# --- several malfunctions in one run ------------------------------------------------------------------------
+def test_a_schedule_lists_the_failures_in_time_order_and_refuses_bad_ones():
+    agents, plan = envs.AGENTS, envs.malfunction_schedule
+    assert plan("green", 5000, ["blue@12000"], agents, 20000) == [(5000, "green"), (12000, "blue")]
+    assert plan("none", 5000, [], agents, 20000) == [(5000, None)]
+    for later, message in ((["green@9000"], "only once"), (["blue@4000"], "one after another"),
+                           (["blue@20000"], "not below --total-episodes"), (["blue:9"], "expected AGENT@EPISODE"),
+                           (["pink@9000"], "unknown agent 'pink'")):  # fmt: skip
+        with pytest.raises(ValueError, match=message):
+            plan("green", 5000, later, agents, 20000)
+    with pytest.raises(ValueError, match="needs a --malfunction-agent"):
+        plan("none", 5000, ["blue@9000"], agents, 20000)
+
+
+def test_two_failed_agents_both_stop():
+    env = envs.make_gridworld()
+    env.set_malfunction(["green", "blue"], "immobile")
+    assert env.failed == ("green", "blue") and env.malfunctioning == "green"
+    obs = env.reset_array(seed=0)
+    for a in range(1, 5):  # the two failed agents try every move (the others idle: nobody pushes them)
+        next_obs, *_ = env.step_array(np.array([a, 0, 0, a]))
+        assert (next_obs == obs).all()
+    env.set_malfunction("green")
+    moved = [(env.reset_array(), env.step_array(np.array([a, 0, 0, a]))[0])[1] for a in range(1, 5)]
+    assert any((m[0, :2] != obs[0, :2]).any() for m in moved)  # blue moves again
+    with pytest.raises(ValueError, match="only once"):
+        env.set_malfunction(["green", "green"])
+
+
+@pytest.mark.parametrize("mode", ["random", "reversed"])
+def test_a_named_agent_does_not_raise_false_alarms_on_its_neighbours(mode):
+    """A random or reversed agent goes where its chosen action does not say; once it is named, the cells it
+    may reach explain its neighbours' failed moves (without that rule: 3 false alarms in 30000 steps)."""
+    env, rng = envs.make_gridworld(), np.random.default_rng(0)
+    env.set_malfunction("green", mode)
+    detector, obs, named = (
+        detection.MoveDetector(4, env.n_rows, env.n_cols, threshold=10.0),
+        env.reset_array(seed=0),
+        [],
+    )
+    for _ in range(30000):
+        actions = rng.integers(5, size=4)
+        next_obs, _, terminated, truncated, _ = env.step_array(actions)
+        detector.step(obs, actions, next_obs)
+        if detector.crossed_by is not None:
+            named.append(envs.AGENTS[detector.crossed_by])
+            detector.forget(detector.crossed_by)
+        obs = env.reset_array() if terminated or truncated else next_obs
+    assert named == ["green"] and max(detector.stat) < 10.0
+
+
+def test_the_detector_names_a_second_failure_after_rearming():
+    env, rng = envs.make_gridworld(), np.random.default_rng(0)
+    detector = detection.Detector("behaviour", list(envs.AGENTS), env.n_rows, env.n_cols, 10.0, 30.0)
+    obs, alarms = env.reset_array(seed=0), []
+    for episode in range(1, 400):
+        if episode in (50, 200):  # green fails, later blue too
+            env.set_malfunction(["green", "blue"][: 1 + (episode == 200)])
+        while True:
+            actions = rng.integers(5, size=4)
+            next_obs, _, terminated, truncated, _ = env.step_array(actions)
+            detector.step(obs, actions, next_obs)
+            obs = next_obs
+            if terminated or truncated:
+                break
+        obs = env.reset_array()
+        if alarm := detector.episode_end(0.0, episode, 0):
+            alarms.append((alarm["episode"], alarm["agent"]))
+            detector.rearm()
+    assert [a for _, a in alarms] == ["green", "blue"]
+    assert 50 <= alarms[0][0] <= 55 and 200 <= alarms[1][0] <= 205
+
+
+@pytest.mark.parametrize("script", ["idqn.py", "vdn_ca.py"])
+def test_a_second_malfunction_fails_another_agent_and_the_graph_composes(tmp_path, script):
+    tiny = ["--total-episodes", "60", "--malfunction-episode", "20", "--later-malfunctions", "blue@40"]
+    tiny += ["--eval-every", "5", "--hidden-size", "32", "--exploration-episodes", "10", "--train-iterations", "2"]
+    graph = ["--relational-graph", "help_malfunctioning"] if script == "vdn_ca.py" else []
+    proc = subprocess.run([sys.executable, os.path.join(REPO, script), *tiny, *graph, "--run-name", "two"],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "episode 20: green malfunctions" in proc.stdout and "episode 40: blue malfunctions" in proc.stdout
+    rows = [json.loads(line) for line in (tmp_path / "runs" / "two" / "eval.jsonl").read_text().splitlines()]
+    assert [r["episode"] for r in rows if r["kind"] == "test"] == [20, 40, 60]
+    eps = {r["episode"]: r["epsilon"] for r in rows if r["kind"] == "eval"}
+    assert eps[40] == pytest.approx(0.05) and eps[45] > 0.5  # epsilon reset again at the second failure
+    if script == "vdn_ca.py":
+        config = json.loads((tmp_path / "runs" / "two" / "config.json").read_text())
+        assert config["after_coefficients"] == [1, 1, 1, 4] and config["after_blue_coefficients"] == [4, 1, 1, 4]
+        assert "blue malfunctions; graph blue>blue:1" in proc.stdout
+
+
+@pytest.mark.parametrize("later", [["green@30"], ["blue@30", "blue@40"], ["blue@99"], ["blue@10"]])
+def test_bad_malfunction_schedules_are_one_line_errors(run_main, tmp_path, later):
+    code, err = run_main("vdn_ca.py", tmp_path, "--total-episodes", "60", "--malfunction-episode", "20",
+                         "--later-malfunctions", *later, "--run-name", "x")  # fmt: skip
+    assert code == 2 and err.startswith("error:") and err.count("\n") == 1
+    assert not (tmp_path / "runs").exists()

@@ -210,16 +210,27 @@ def test_graph_switches_exactly_at_the_malfunction(tmp_path):
     assert config["before_coefficients"] == [1, 1, 1, 1] and config["after_coefficients"] == [1, 1, 1, 4]
 
 
-def test_same_seed_same_log_and_another_seed_differs(tmp_path):
+@pytest.mark.parametrize("mode", ["immobile", "random"])
+def test_same_seed_same_log_and_another_seed_differs(tmp_path, mode):
     for name, seed in (("a", "1"), ("b", "1"), ("c", "2")):
-        main("vdn_ca.py", *TINY, "--seed", seed, "--run-name", name, cwd=tmp_path)
+        main("vdn_ca.py", *TINY, "--seed", seed, "--malfunction-mode", mode, "--run-name", name, cwd=tmp_path)
     log = {name: (tmp_path / "runs" / name / "eval.jsonl").read_text() for name in "abc"}
     assert log["a"] == log["b"] and log["a"] != log["c"]
 
 
-@pytest.mark.parametrize("script", ["idqn.py", "vdn_ca.py"])
-def test_killed_run_resumes_to_the_uninterrupted_log(tmp_path, script):
-    budget = ["--total-episodes", "300", "--malfunction-episode", "150", "--eval-every", "10"]
+@pytest.mark.parametrize("script,mode", [("idqn.py", "immobile"), ("vdn_ca.py", "random")])
+def test_killed_run_resumes_to_the_uninterrupted_log(tmp_path, script, mode):
+    """A random-mode agent draws from the env's RNG, which is seeded per episode: it resumes exactly too."""
+    budget = [
+        "--total-episodes",
+        "300",
+        "--malfunction-episode",
+        "150",
+        "--eval-every",
+        "10",
+        "--malfunction-mode",
+        mode,
+    ]
     budget += ["--exploration-episodes", "50", "--checkpoint-every", "40", "--hidden-size", "32"]
     main(script, *budget, "--run-name", "whole", cwd=tmp_path)
     proc = subprocess.Popen(

@@ -92,7 +92,11 @@ def main() -> None:
     if module.__name__ in ("idqn", "vdn_ca"):
         env = envs.make_gridworld(layout=args.layout, max_steps=args.max_steps, push_reward=args.push_reward,
                                   render_mode="rgb_array")  # fmt: skip
-        env.set_malfunction(args.malfunction_agent if malfunction and args.malfunction_agent != "none" else None)
+        episode = saved.get("episode", saved.get("loop", {}).get("episode", 0))
+        schedule = envs.malfunction_schedule(args.malfunction_agent, args.malfunction_episode, args.later_malfunctions,
+                                             env.possible_agents, args.total_episodes)  # fmt: skip
+        failed = [agent for at, agent in schedule if agent and at <= episode] if malfunction else []
+        env.set_malfunction(failed, args.malfunction_mode)
         returns, length, consumed = envs.greedy_episode(env, policy(module, saved, env, cli.seed), frames)
         per_agent = ", ".join(f"{a} {r:+.0f}" for a, r in zip(env.possible_agents, returns, strict=True))
         print(f"{saved.get('method', module.__name__)}, malfunction: {malfunction}; {length} steps: {per_agent}; "
