@@ -79,6 +79,16 @@ def test_seed_and_grid_expansion(fake):
     ]
 
 
+def test_a_bare_script_name_comes_from_scripts_dir(fake, monkeypatch, tmp_path):
+    """A snapshot in --scripts-dir wins over a same-named file where the runner starts (e.g. the repository)."""
+    (tmp_path / "vdn_ca.py").write_text("")
+    monkeypatch.chdir(tmp_path)
+    job = runner.plan(runner.Args(script="vdn_ca.py", scripts_dir=str(fake), workdir=str(fake)), [])[0]
+    assert job.cmd[1] == str(fake / "vdn_ca.py")
+    job = runner.plan(runner.Args(script="vdn_ca.py", workdir=str(fake)), [])[0]
+    assert job.cmd[1] == str(tmp_path / "vdn_ca.py")  # no --scripts-dir: the file here
+
+
 def test_protocol_presets(fake):
     jobs = runner.plan(runner.Args(protocol="gridworld", scripts_dir=str(fake), workdir=str(fake)), [])
     assert len(jobs) == 30 and all(j.state == "fresh" for j in jobs)

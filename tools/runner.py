@@ -61,7 +61,7 @@ class Args:
     workdir: str = "."
     """directory the scripts run in; their logs go to WORKDIR/runs/<run_name>/"""
     scripts_dir: str = str(ROOT)
-    """folder holding the protocols' scripts (idqn.py, vdn_ca.py, iqf_mqf_ca.py, maddpg.py)"""
+    """folder holding the scripts (idqn.py, vdn_ca.py, iqf_mqf_ca.py, maddpg.py), e.g. a snapshot of them"""
     python: str = sys.executable
     """Python interpreter for the commands"""
     ray_address: str | None = None
@@ -156,9 +156,10 @@ def plan(args: Args, extra: list[str]) -> list[Job]:
         ]
         seeds = args.seeds or PROTOCOLS[args.protocol]["seeds"]
         prefix = args.name_prefix or args.protocol
-    else:  # a bare script name is one of this repository's, wherever the runner is started from
-        in_repo = not Path(args.script).is_file() and (ROOT / args.script).is_file()
-        script = str(ROOT / args.script) if in_repo else args.script
+    else:  # --scripts-dir's copy if one is given; else a file here, else this repository's
+        in_dir = Path(args.scripts_dir) / args.script
+        given_dir = Path(args.scripts_dir).resolve() != ROOT and in_dir.is_file()
+        script = str(in_dir) if given_dir or (not Path(args.script).is_file() and in_dir.is_file()) else args.script
         methods = [(Path(args.script).stem, script, [])]
         seeds = args.seeds or [1]
         prefix = args.name_prefix or ""
