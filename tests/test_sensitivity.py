@@ -1,0 +1,78 @@
+"""tools/sensitivity.py on synthetic logs with known answers: cells, rescue and collapse counts, the censored
+median of the first rescue, Fisher's p, the paper's-picture flag, and refusal of mixed protocols."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+GRID = ["blue", "red", "orange", "green"]
+
+
+def fake_run(runs, name, method, seed, lr, rescue_at=None, final=22.0, **config):
+    """A grid-world run (malfunction at 100, evals every 10 to 200) whose green is first rescued at eval
+    episode `rescue_at` (None: never) and whose final test team return is `final`."""
+    d = runs / name
+    d.mkdir(parents=True)
+    cfg = {"method": method, "env_id": "gridworld", "agents": GRID, "seed": seed, "learning_rate": lr}
+    cfg |= {"total_episodes": 200, "malfunction_episode": 100, "malfunction_agent": "green"} | config
+    (d / "config.json").write_text(json.dumps(cfg))
+
+    def row(kind, episode, phase, rescued, team):
+        consumed = {"blue": True, "red": True, "orange": True, "green": rescued}
+        return {"kind": kind, "episode": episode, "phase": phase, "team_return": team, "consumed": consumed}
+
+    rows = [row("eval", e, "before", True, 24.0) for e in range(10, 101, 10)]
+    rows += [row("eval", e, "after", rescue_at is not None and e >= rescue_at, 10.0) for e in range(110, 201, 10)]
+    (d / "eval.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    after = row("test", 200, "after", rescue_at is not None, final)
+    summary = {"method": method, "env_id": "gridworld", "seed": seed, "before": row("test", 100, "before", True, 24.0)}
+    (d / "summary.json").write_text(
+        json.dumps(summary | {"after": after, "total_episodes": 200, "malfunction_episode": 100})
+    )
+
+
+def run_tool(runs, out):
+    cmd = [sys.executable, str(ROOT / "tools" / "sensitivity.py"), "--runs-dir", str(runs), "--out-dir", str(out)]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+
+
+def test_cells_counts_and_the_papers_picture(tmp_path):
+    runs = tmp_path / "runs"
+    for seed in range(1, 5):  # lr 1e-3: VDN collapses in 3 of 4 runs, CA-VDN rescues all, at 110-140
+        collapsed = seed <= 3
+        fake_run(runs, f"v3_{seed}", "VDN", seed, 1e-3, None if collapsed else 150, -40.0 if collapsed else 22.0)
+        fake_run(runs, f"c3_{seed}", "CA-VDN", seed, 1e-3, 100 + 10 * seed)
+        fake_run(runs, f"v4_{seed}", "VDN", seed, 1e-4, 150)  # lr 1e-4: both rescue, VDN later
+        fake_run(runs, f"c4_{seed}", "CA-VDN", seed, 1e-4, 120, td_loss="squared")
+    proc = run_tool(runs, tmp_path / "out")
+    assert proc.returncode == 0, proc.stderr
+    rows = {(r["learning_rate"], r["method"]): r for r in csv_rows(tmp_path / "out" / "sensitivity.csv")}
+    assert rows["0.001", "VDN"]["rescued"] == "1" and rows["0.001", "VDN"]["collapsed"] == "3"
+    assert rows["0.001", "VDN"]["never_rescued"] == "3" and rows["0.001", "VDN"]["first_rescue_median"] == "inf"
+    assert rows["0.001", "CA-VDN"]["first_rescue_median"] == "20"  # rescues 10, 20, 30, 40 after: inverted-CDF median
+    assert float(rows["0.001", "CA-VDN"]["rescued_lo"]) == pytest.approx(0.5101, abs=1e-3)  # Wilson 4/4
+    versus = {r["learning_rate"]: r for r in csv_rows(tmp_path / "out" / "versus.csv")}
+    assert float(versus["0.001"]["fisher_p"]) == pytest.approx(10 / 70)  # [[4, 0], [1, 3]], by hand
+    assert versus["0.001"]["paper_picture"] == "True" and versus["0.0001"]["paper_picture"] == "False"
+    assert versus["0.0001"]["ca_first_rescue_median"] == "20" and versus["0.0001"]["vdn_first_rescue_median"] == "50"
+    assert float(versus["0.0001"]["mann_whitney_p"]) < 0.05
+    assert (tmp_path / "out" / "fig_sensitivity.png").stat().st_size > 1000
+
+
+def csv_rows(path):
+    import csv
+
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_mixed_protocols_are_refused(tmp_path):
+    runs = tmp_path / "runs"
+    fake_run(runs, "a", "VDN", 1, 1e-3, 150)
+    fake_run(runs, "b", "VDN", 2, 1e-3, 150, malfunction_mode="random")
+    proc = run_tool(runs, tmp_path / "out")
+    assert proc.returncode == 2 and proc.stderr.startswith("error: b has another protocol than a")
