@@ -20,13 +20,14 @@ Two signals:
       S_i <- max(0, S_i + log((1 - p1) / (1 - p0))) after a move that did what it should,
   and the alarm names the agent whose S_i first exceeds the threshold h.
 * behaviour, Ant (``DynamicsDetector``): a healthy leg's motion follows its torque. Per agent, a ridge
-  regression of the change of its observation on (observation, chosen action, 1), fitted on replay
+  regression of the change of its observation on (observation, chosen action, 1), fitted on healthy replay
   transitions, splits each prediction into a part u that the chosen action causes and the rest. The score
   z = <u, -e> / |u| (e the model's error, both in units of the error's healthy spread) is about N(0, 1) while
   the leg moves as predicted and about |u| once the torque is gone (|u| (1 - f) for a torque weakened to f,
-  2 |u| for a reversed one): a matched filter for "the action did not act". After each fit the level of z
-  under the current policy is learned for 2000 steps; then a CUSUM of z standardized against its running
-  level, S_i <- max(0, S_i + z_i - k), names the first agent to cross h.
+  2 |u| for a reversed one): a matched filter for "the action did not act". Each z is standardized by its
+  level on the fit's own transitions, the median over the watched agents is subtracted (a change all legs
+  share, e.g. the policy's drift, is no failure), and a CUSUM S_i <- max(0, S_i + z_i - median - k) names
+  the first agent to cross h.
 * team return (``ReturnDetector``): a one-sided CUSUM of the episodic team return's standardized drop
   below its running mean and deviation (exponential averages), S <- max(0, S + (mean - R) / sd - k). It
   times a drop; the agent it names is the one with the largest behavioural S_i.
@@ -40,6 +41,10 @@ import numpy as np
 
 DELTAS = ((0, 0), (-1, 0), (1, 0), (0, -1), (0, 1))  # envs.py's actions: idle, up, down, left, right
 DETECTIONS = ("oracle", "behaviour", "return")
+# The Ant's DynamicsDetector is refitted every REFIT_EVERY episodes on the FIT_WINDOW replay transitions that
+# end FIT_MARGIN steps ago: a failure younger than the margin is never learned as the healthy relation
+# [chosen offline on seed 2's replay and policy: docs/detection.md].
+FIT_WINDOW, FIT_MARGIN, REFIT_EVERY = 10_000, 2_000, 50
 
 
 class MoveDetector:
@@ -107,16 +112,14 @@ class MoveDetector:
 
 class DynamicsDetector:
     """Per agent, a linear model of its observation's change from (observation, chosen action), and a CUSUM of
-    how far its error points against the action's predicted effect (see the module docstring)."""
+    how far its error points against the action's predicted effect, relative to the other agents' (see the
+    module docstring)."""
 
-    def __init__(self, n_agents: int, threshold: float, slack: float = 0.5, rate: float = 0.01, ridge: float = 1e-2,
-                 settle: int = 500, refit_every: int = 20, window: int = 10_000):  # fmt: skip
-        self.n_agents, self.threshold, self.slack, self.rate, self.ridge = n_agents, threshold, slack, rate, ridge
-        self.refit_every, self.window = refit_every, window  # the scripts refit every this many episodes, on the latest
-        self.settle, self.since_fit = settle, 0  # after a fit, the level of z is learned for `settle` steps first
+    def __init__(self, n_agents: int, threshold: float, slack: float = 0.5, ridge: float = 1e-2):
+        self.n_agents, self.threshold, self.slack, self.ridge = n_agents, threshold, slack, ridge
         self.model = None  # (n_agents, obs_dim + act_dim + 1, obs_dim), set by fit()
         self.noise = None  # (n_agents, obs_dim): the model's error variance per observation entry
-        self.mean, self.var = [0.0] * n_agents, [1.0] * n_agents
+        self.mean, self.sd = [0.0] * n_agents, [1.0] * n_agents  # z's level on the fit's own transitions
         self.stat, self.steps, self.crossed_at, self.crossed_by = [0.0] * n_agents, 0, None, None
         self.ignored: list[int] = []  # agents already named: no longer watched
 
@@ -133,45 +136,42 @@ class DynamicsDetector:
         return -(u * e).sum(-1) / (np.linalg.norm(u, axis=-1) + 1e-6)
 
     def fit(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> None:
-        """Ridge regression per agent on transitions (n_agents, N, .); the reference level restarts."""
+        """Ridge regression per agent on healthy transitions (n_agents, N, .), and z's level on them. The
+        scripts refit on the replay's transitions older than a margin, so a fresh failure is never learned."""
         x = np.concatenate([obs, actions, np.ones(obs.shape[:-1] + (1,))], -1).astype(np.float64)
         change = (next_obs - obs).astype(np.float64)
         gram = np.einsum("and,ane->ade", x, x) + self.ridge * x.shape[1] * np.eye(x.shape[-1])
         self.model = np.linalg.solve(gram, np.einsum("and,ane->ade", x, change))
         self.noise = (change - np.einsum("and,ade->ane", x, self.model)).var(1) + 1e-6
-        self.mean, self.var, self.since_fit = [0.0] * self.n_agents, [1.0] * self.n_agents, 0
+        z = self.scores(obs, actions, next_obs)
+        self.mean, self.sd = z.mean(1).tolist(), (z.std(1) + 1e-6).tolist()
 
     def step(self, obs, actions, next_obs) -> None:
         self.steps += 1
         if self.model is None:
             return
-        self.since_fit += 1
-        rate = max(self.rate, 1.0 / self.since_fit)  # the plain mean and variance while settling
-        for i, z in enumerate(self.scores(obs[:, None], actions[:, None], next_obs[:, None])[:, 0].tolist()):
-            if self.since_fit > self.settle and i not in self.ignored:
-                standard = min(max((z - self.mean[i]) / math.sqrt(self.var[i]), -3.0), 3.0)  # one odd step: no proof
-                self.stat[i] = max(0.0, self.stat[i] + standard - self.slack)
-                if self.crossed_at is None and self.stat[i] > self.threshold:
-                    self.crossed_at, self.crossed_by = self.steps, i
-            delta = z - self.mean[i]  # the level follows slow drifts (the policy changes what the legs do)
-            self.mean[i] += rate * delta
-            self.var[i] = (1 - rate) * (self.var[i] + rate * delta * delta)
+        z = self.scores(obs[:, None], actions[:, None], next_obs[:, None])[:, 0]
+        standard = np.clip((z - np.array(self.mean)) / np.array(self.sd), -3.0, 3.0)  # one odd step: no proof
+        watched = [i for i in range(self.n_agents) if i not in self.ignored]
+        common = float(np.median(standard[watched])) if watched else 0.0  # what all legs share is no failure
+        for i in watched:
+            self.stat[i] = max(0.0, self.stat[i] + float(standard[i]) - common - self.slack)
+            if self.crossed_at is None and self.stat[i] > self.threshold:
+                self.crossed_at, self.crossed_by = self.steps, i
 
     suspect, forget = MoveDetector.suspect, MoveDetector.forget
 
     def state_dict(self) -> dict:
         fitted = self.model is not None
         return {"model": self.model.tolist() if fitted else None, "noise": self.noise.tolist() if fitted else None,
-                "mean": list(self.mean), "var": list(self.var), "stat": list(self.stat), "steps": self.steps,
-                "crossed_at": self.crossed_at, "crossed_by": self.crossed_by, "since_fit": self.since_fit,
-                "ignored": list(self.ignored)}  # fmt: skip
+                "mean": list(self.mean), "sd": list(self.sd), "stat": list(self.stat), "steps": self.steps,
+                "crossed_at": self.crossed_at, "crossed_by": self.crossed_by, "ignored": list(self.ignored)}  # fmt: skip
 
     def load_state_dict(self, state: dict) -> None:
         fitted = state["model"] is not None
-        self.since_fit = state["since_fit"]
         self.model = np.array(state["model"]) if fitted else None
         self.noise = np.array(state["noise"]) if fitted else None
-        self.mean, self.var, self.stat = list(state["mean"]), list(state["var"]), list(state["stat"])
+        self.mean, self.sd, self.stat = list(state["mean"]), list(state["sd"]), list(state["stat"])
         self.steps, self.crossed_at, self.crossed_by = state["steps"], state["crossed_at"], state["crossed_by"]
         self.ignored = list(state.get("ignored", []))
 
@@ -251,3 +251,13 @@ class Detector:
         self.moves.load_state_dict(state["moves"])
         self.returns.load_state_dict(state["returns"])
         self.alarm = state["alarm"]
+
+
+def refit(detector: Detector, memory, episode: int) -> None:
+    """The Ant scripts' call at every episode's end: (re)fit the DynamicsDetector on the replay memory
+    (arrays (n_agents, capacity, dim), circular at memory.pos) when due and the memory is long enough."""
+    moves, needed = detector.moves, FIT_WINDOW + FIT_MARGIN
+    if memory.size < needed or (moves.model is not None and episode % REFIT_EVERY):
+        return
+    idx = (memory.pos - needed + np.arange(FIT_WINDOW)) % memory.capacity  # oldest first, margin left out
+    moves.fit(memory.obs[:, idx], memory.actions[:, idx], memory.next_obs[:, idx])

@@ -235,6 +235,7 @@ def check_args(args: Args, agents: list[str]) -> None:
     ]
     rules += [(args.malfunction_episode < args.total_episodes, "--malfunction-episode must be below --total-episodes")]
     rules += [(args.malfunction_agent in (*agents, "none"), f"--malfunction-agent must be one of {agents} or none")]
+    rules += [(min(args.detection_threshold, args.return_threshold) > 0, "--detection-threshold and --return-threshold must be > 0")]  # fmt: skip
     rules += [(args.checkpoint_every >= 0, "--checkpoint-every must be >= 0"), (args.run_name or not args.resume,
               "--resume needs --run-name"), (not args.track or importlib.util.find_spec("wandb"), "--track needs wandb (pip install wandb)")]  # fmt: skip
     for ok, message in rules:

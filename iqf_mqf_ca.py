@@ -35,6 +35,7 @@ import torch.nn.functional as F
 import tyro
 from torch.utils.tensorboard import SummaryWriter
 
+import detection
 import envs
 from relational import graph_pair
 
@@ -91,6 +92,13 @@ class Args:
     """zero: the leg's torques are zero (the authors' code); lock: its joints are held where they were"""
     malfunction_strength: float | None = None
     """weak: the torque factor in [0, 1] (default 0.25); noisy: the std of the noise added to it (default 0.5)"""
+    detection: Literal["oracle", "behaviour", "return"] = "oracle"
+    """who tells the team: oracle (the schedule, the paper's assumption) or detection.py from what the team
+    observes: behaviour (a leg whose torques stop moving it as before) or return (a drop of the team return)"""
+    detection_threshold: float = 20.0
+    """the behaviour detector's CUSUM threshold [chosen offline on seed 2: docs/detection.md]"""
+    return_threshold: float = 30.0
+    """the return detector's CUSUM threshold [not calibrated on the Ant]"""
     eval_every: int = 1000
     """greedy evaluation every this many training episodes"""
     eval_episodes: int = 100
@@ -251,6 +259,7 @@ def provenance() -> dict:
 BRANCH = {"algo", "relational_graph", "malfunction_mode", "malfunction_agent", "replay_action", "branch_from"}
 BRANCH |= {"malfunction_checkpoint", "exp_name"}  # what a branch from a malfunction.pt may change besides RESUMABLE
 BRANCH |= {"max_grad_norm", "target_value", "top_fraction"}  # post-malfunction stabilisers, for ablations
+BRANCH |= {"detection", "detection_threshold", "return_threshold"}  # detect the failure from a trained team
 METHODS = {"iqf": "IQF", "mqf": "MQF", "ca-mqf": "CA-MQF"}
 
 
@@ -277,6 +286,7 @@ def check_args(args: Args, agents: list[str]) -> None:
     rules += [(strength is None or mode in ("weak", "noisy"), "--malfunction-strength applies to weak and noisy only"),
               (strength is None or (0 <= strength <= 1 if mode == "weak" else strength > 0), "--malfunction-strength "
                "must lie in [0, 1] for weak, be > 0 for noisy")]  # fmt: skip
+    rules += [(min(args.detection_threshold, args.return_threshold) > 0, "--detection-threshold and --return-threshold must be > 0")]  # fmt: skip
     rules += [(args.checkpoint_every >= 0, "--checkpoint-every must be >= 0"), (args.run_name or not args.resume,
               "--resume needs --run-name"), (not args.track or importlib.util.find_spec("wandb"), "--track needs wandb (pip install wandb)")]  # fmt: skip
     for ok, message in rules:
@@ -442,6 +452,16 @@ def td_terms(q_taken, next_v, rewards, terminated, gamma: float, mixing: torch.T
     return mixing @ q_taken, rewards + gamma * not_done * (mixing @ next_v)
 
 
+def mixing_weights(algo: str, graphs, device) -> tuple:
+    """(before, after) the team reacts to the failure: None for IQF's independent losses, all ones for MQF,
+    the relational graphs' column sums for CA-MQF."""
+    if algo == "iqf":
+        return (None, None)
+    if algo == "mqf":
+        return (torch.ones(len(graphs[0].agents), device=device),) * 2
+    return tuple(torch.as_tensor(g.coefficients, dtype=torch.float32, device=device) for g in graphs)
+
+
 def td_loss(q, target, kind: str = "squared", delta: float = 1.0) -> torch.Tensor:
     """Squared or Huber TD error, mean over the batch, summed over IQF's agents (q, target: (n_agents, B))
     or of the one Q_tot (B,). Huber: (q-y)^2/2 for |q-y| <= delta, else delta (|q-y| - delta/2)."""
@@ -500,11 +520,9 @@ if __name__ == "__main__":
     optimizer = torch.optim.Adam(qf.parameters(), lr=args.learning_rate, fused=True)
     nets, optimizers = {"qf": qf, "target": target}, {"qf": optimizer}
     tau_per_update = target_rate(args.tau, args.tau_per, args.train_frequency)
-    mixing_weights = {  # (before, after) the malfunction; None: IQF's independent losses
-        "iqf": (None, None),
-        "mqf": (torch.ones(n_agents, device=device),) * 2,
-        "ca-mqf": tuple(torch.as_tensor(g.coefficients, dtype=torch.float32, device=device) for g in graphs),
-    }[args.algo]
+    mixing = mixing_weights(args.algo, graphs, device)
+    detector = None if args.detection == "oracle" else detection.Detector(args.detection, env.agents, 0, 0,
+        args.detection_threshold, args.return_threshold, detection.DynamicsDetector(n_agents, args.detection_threshold))  # fmt: skip
 
     @torch.no_grad()
     def greedy(obs: np.ndarray, generator: torch.Generator | None = None) -> np.ndarray:
@@ -525,11 +543,19 @@ if __name__ == "__main__":
         {},
         [],
     )
+    reacted, named = False, failed  # whether the team has reacted to a failure (oracle: at once), and to whose
     if checkpoint is not None:
         loop = restore_state(checkpoint, nets, optimizers, memory, rng)
         global_step, episode, n_updates, eval_lines, wall_time_s, malfunction, tests, window = (
             loop[k] for k in ("global_step", "episode", "n_updates", "eval_lines", "wall_time_s", "malfunction",
                               "tests", "window"))  # fmt: skip
+        reacted = bool(loop.get("reacted", malfunction) or (branch and detector is None))  # oracle: told at once
+        named = loop.get("named", failed)
+        if detector is not None and "detector" in loop:
+            detector.load_state_dict(loop["detector"])
+        if named != failed:  # the detector named another agent than the schedule broke
+            graphs = graph_pair(args.relational_graph, env.agents, env.agents[named])
+            mixing = mixing_weights(args.algo, graphs, device)
         with open(eval_path + ".tmp", "w") as f:
             f.writelines(eval_rows[:eval_lines])  # rows written after the checkpoint are redone
         os.replace(eval_path + ".tmp", eval_path)
@@ -556,6 +582,8 @@ if __name__ == "__main__":
     writer = SummaryWriter(run_dir, purge_step=global_step if checkpoint else None)
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))  # fmt: skip
     start_time, start_step, start_episode = time.time(), global_step, episode
+    if detector is not None:
+        detection.refit(detector, memory, episode)  # a branch watches from its first step
     obs, _ = env.reset(seed=envs.episode_seed(args.seed, 0, episode))
     ep_return = 0.0
     while episode < args.total_episodes:
@@ -565,10 +593,12 @@ if __name__ == "__main__":
             actions = rng.uniform(-1, 1, (n_agents, act_dim))
         next_obs, reward, terminated, truncated, info = env.step(actions)
         stored = actions
-        if malfunction and args.replay_action == "executed":  # ALGO LOGIC: the failed leg's torque was zero
+        if reacted and args.replay_action == "executed":  # ALGO LOGIC: the failed leg's torque was zero
             stored = actions.copy()
-            stored[failed] = 0.0
+            stored[named] = 0.0
         memory.add(obs, stored, reward, next_obs, terminated)  # a truncated episode still bootstraps
+        if detector is not None:
+            detector.step(obs, actions, next_obs)
         obs, ep_return, global_step = next_obs, ep_return + reward, global_step + 1
 
         # ALGO LOGIC: learn (one shared minibatch of transitions for all agents)
@@ -583,8 +613,7 @@ if __name__ == "__main__":
             with torch.autocast(device.type, torch.bfloat16, enabled=args.bf16):
                 coeffs = qf(b["obs"])
             q_taken = (coeffs.float() * basis(b["actions"])).sum(-1)
-            mixing = mixing_weights[malfunction]
-            q, y = td_terms(q_taken, next_v, b["rewards"], b["terminated"], args.gamma, mixing)
+            q, y = td_terms(q_taken, next_v, b["rewards"], b["terminated"], args.gamma, mixing[reacted])
             loss = td_loss(q, y, args.td_loss, args.huber_delta)
             optimizer.zero_grad()
             loss.backward()
@@ -631,7 +660,9 @@ if __name__ == "__main__":
         if episode % args.eval_every == 0 or episode == args.malfunction_episode:
             window = []
         loop = dict(global_step=global_step, episode=episode, n_updates=n_updates, eval_lines=eval_lines,
-                    wall_time_s=wall_time_s + time.time() - start_time, tests=tests, window=window)  # fmt: skip
+                    wall_time_s=wall_time_s + time.time() - start_time, tests=tests, window=window,
+                    reacted=reacted, named=named)  # fmt: skip
+        loop |= {"detector": detector.state_dict()} if detector is not None else {}
         if episode == args.malfunction_episode:
             if args.malfunction_checkpoint:  # the point where MQF and CA-MQF (or two leg modes) part ways
                 state = training_state(args, nets, optimizers, memory, rng, malfunction=False, **loop)
@@ -641,7 +672,23 @@ if __name__ == "__main__":
             eval_env.set_malfunction(
                 args.malfunction_agent, args.malfunction_mode, env.lock_angles, args.malfunction_strength
             )
-            malfunction = True  # ALGO LOGIC: the relational graph switches (mixing_weights[True])
+            malfunction = True
+        alarm = None if detector is None else detector.episode_end(ep_return, episode, global_step)
+        if alarm or (detector is None and malfunction and not reacted):  # the team is told, or finds out
+            reacted = True  # ALGO LOGIC: the relational graph switches (mixing[True])
+            if alarm:
+                named = env.agents.index(alarm["agent"])
+                graphs = graph_pair(args.relational_graph, env.agents, alarm["agent"])
+                mixing = mixing_weights(args.algo, graphs, device)
+                with open(eval_path, "a") as f:
+                    f.write(json.dumps({"kind": "alarm", "phase": ("before", "after")[malfunction]} | alarm) + "\n")
+                eval_lines += 1
+                writer.add_scalar("detection/alarm_episode", episode, global_step)
+                detector.rearm()
+                print(f"episode {episode}: the detector names {alarm['agent']}", flush=True)
+        if detector is not None:
+            detection.refit(detector, memory, episode)
+            loop |= dict(eval_lines=eval_lines, reacted=reacted, named=named, detector=detector.state_dict())
         stopping = bool(STOP) and episode < args.total_episodes
         if stopping or (args.checkpoint_every and episode % args.checkpoint_every == 0 and episode < args.total_episodes):  # fmt: skip
             state = training_state(args, nets, optimizers, memory, rng, malfunction=malfunction, **loop)

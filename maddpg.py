@@ -35,6 +35,7 @@ import torch.nn.functional as F
 import tyro
 from torch.utils.tensorboard import SummaryWriter
 
+import detection
 import envs
 
 
@@ -86,6 +87,13 @@ class Args:
     """zero: the leg's torques are zero (the authors' code); lock: its joints are held where they were"""
     malfunction_strength: float | None = None
     """weak: the torque factor in [0, 1] (default 0.25); noisy: the std of the noise added to it (default 0.5)"""
+    detection: Literal["oracle", "behaviour", "return"] = "oracle"
+    """who tells the team (only --replay-action executed listens): oracle (the schedule) or detection.py from
+    what the team observes: behaviour (a leg whose torques stop moving it as before) or return (its drop)"""
+    detection_threshold: float = 20.0
+    """the behaviour detector's CUSUM threshold [chosen offline on seed 2: docs/detection.md]"""
+    return_threshold: float = 30.0
+    """the return detector's CUSUM threshold [not calibrated on the Ant]"""
     eval_every: int = 1000
     """greedy evaluation every this many training episodes"""
     eval_episodes: int = 100
@@ -251,6 +259,7 @@ def check_args(args: Args, agents: list[str]) -> None:
     rules += [(strength is None or mode in ("weak", "noisy"), "--malfunction-strength applies to weak and noisy only"),
               (strength is None or (0 <= strength <= 1 if mode == "weak" else strength > 0), "--malfunction-strength "
                "must lie in [0, 1] for weak, be > 0 for noisy")]  # fmt: skip
+    rules += [(min(args.detection_threshold, args.return_threshold) > 0, "--detection-threshold and --return-threshold must be > 0")]  # fmt: skip
     rules += [(args.checkpoint_every >= 0, "--checkpoint-every must be >= 0"), (args.run_name or not args.resume,
               "--resume needs --run-name"), (not args.track or importlib.util.find_spec("wandb"), "--track needs wandb (pip install wandb)")]  # fmt: skip
     for ok, message in rules:
@@ -432,6 +441,9 @@ if __name__ == "__main__":
         """The actors' deterministic actions."""
         return actor(torch.as_tensor(obs, device=device).unsqueeze(1)).squeeze(1).cpu().numpy()
 
+    detector = None if args.detection == "oracle" else detection.Detector(args.detection, env.agents, 0, 0,
+        args.detection_threshold, args.return_threshold, detection.DynamicsDetector(n_agents, args.detection_threshold))  # fmt: skip
+
     # TRY NOT TO MODIFY: the loop state; a checkpoint holds all of it, so that a resumed run continues exactly.
     memory = ReplayMemory(args.buffer_size, n_agents, env.obs_dim, act_dim, critic_obs_dim * use_state)
     global_step, episode, n_updates, eval_lines, wall_time_s, malfunction, tests, window = (
@@ -444,11 +456,15 @@ if __name__ == "__main__":
         {},
         [],
     )
+    reacted, named = False, failed  # whether the team has reacted to a failure (oracle: at once), and to whose
     if checkpoint is not None:
         loop = restore_state(checkpoint, nets, optimizers, memory, rng)
         global_step, episode, n_updates, eval_lines, wall_time_s, malfunction, tests, window = (
             loop[k] for k in ("global_step", "episode", "n_updates", "eval_lines", "wall_time_s", "malfunction",
                               "tests", "window"))  # fmt: skip
+        reacted, named = loop.get("reacted", malfunction), loop.get("named", failed)
+        if detector is not None:
+            detector.load_state_dict(loop["detector"])
         with open(eval_path + ".tmp", "w") as f:
             f.writelines(eval_rows[:eval_lines])  # rows written after the checkpoint are redone
         os.replace(eval_path + ".tmp", eval_path)
@@ -482,12 +498,14 @@ if __name__ == "__main__":
         state = env.state() if use_state else None
         next_obs, reward, terminated, truncated, info = env.step(actions)
         stored = actions
-        if malfunction and args.replay_action == "executed":  # ALGO LOGIC: the failed leg's torque was zero
+        if reacted and args.replay_action == "executed":  # ALGO LOGIC: the failed leg's torque was zero
             stored = actions.copy()
-            stored[failed] = 0.0
+            stored[named] = 0.0
         memory.add(
             obs, stored, reward, next_obs, terminated, state, env.state() if use_state else None
         )  # a truncated episode still bootstraps
+        if detector is not None:
+            detector.step(obs, actions, next_obs)
         obs, ep_return, global_step = next_obs, ep_return + reward, global_step + 1
 
         # ALGO LOGIC: learn (one shared minibatch of transitions for all agents)
@@ -547,14 +565,28 @@ if __name__ == "__main__":
                 writer.add_scalar("eval/origin_distance", row["origin_distance"], global_step)
         if episode % args.eval_every == 0 or episode == args.malfunction_episode:
             window = []
-        loop = dict(global_step=global_step, episode=episode, n_updates=n_updates, eval_lines=eval_lines,
-                    wall_time_s=wall_time_s + time.time() - start_time, tests=tests, window=window)  # fmt: skip
         if episode == args.malfunction_episode:
             env.set_malfunction(args.malfunction_agent, args.malfunction_mode, strength=args.malfunction_strength)
             eval_env.set_malfunction(
                 args.malfunction_agent, args.malfunction_mode, env.lock_angles, args.malfunction_strength
             )
             malfunction = True  # nothing else changes: MADDPG adapts from the reward alone
+        alarm = None if detector is None else detector.episode_end(ep_return, episode, global_step)
+        reacted = reacted or (detector is None and malfunction)  # the oracle tells at once
+        if alarm:  # the team finds out: from now on the named leg's replay action is zero (if executed)
+            reacted, named = True, env.agents.index(alarm["agent"])
+            with open(eval_path, "a") as f:
+                f.write(json.dumps({"kind": "alarm", "phase": ("before", "after")[malfunction]} | alarm) + "\n")
+            eval_lines += 1
+            writer.add_scalar("detection/alarm_episode", episode, global_step)
+            detector.rearm()
+            print(f"episode {episode}: the detector names {alarm['agent']}", flush=True)
+        if detector is not None:
+            detection.refit(detector, memory, episode)
+        loop = dict(global_step=global_step, episode=episode, n_updates=n_updates, eval_lines=eval_lines,
+                    wall_time_s=wall_time_s + time.time() - start_time, tests=tests, window=window,
+                    reacted=reacted, named=named)  # fmt: skip
+        loop |= {"detector": detector.state_dict()} if detector is not None else {}
         stopping = bool(STOP) and episode < args.total_episodes
         if stopping or (args.checkpoint_every and episode % args.checkpoint_every == 0 and episode < args.total_episodes):  # fmt: skip
             state = training_state(args, nets, optimizers, memory, rng, malfunction=malfunction, **loop)

@@ -99,8 +99,7 @@ def test_a_script_with_detection_names_green_and_reacts_to_its_alarm(tmp_path):
 
 
 def test_dynamics_detector_pins_the_leg_whose_torque_stopped_mattering():
-    """Synthetic legs (experimental detector, not wired into the Ant scripts yet): each observation changes by
-    B_i a_i plus noise; agent 1's torque then stops acting."""
+    """Synthetic legs: each observation changes by B_i a_i plus noise; agent 1's torque then stops acting."""
     rng = np.random.default_rng(0)
     n, obs_dim, act_dim = 3, 4, 2
     gains = rng.normal(size=(n, act_dim, obs_dim))
@@ -113,7 +112,7 @@ def test_dynamics_detector_pins_the_leg_whose_torque_stopped_mattering():
         change = np.einsum("nsk,nke->nse", executed, gains) + 0.1 * rng.normal(size=(n, steps, obs_dim))
         return obs, actions, obs + change
 
-    detector = detection.DynamicsDetector(n, threshold=20.0, settle=100)
+    detector = detection.DynamicsDetector(n, threshold=20.0)
     detector.fit(*transitions(2000))
     for o, a, o2 in zip(*(x.transpose(1, 0, 2) for x in transitions(600)), strict=True):
         detector.step(o, a, o2)
@@ -140,10 +139,13 @@ def test_bad_malfunction_options_are_one_line_errors(run_main, tmp_path, script,
     assert code == 2 and last.startswith("error: ") and message in last and not (tmp_path / "runs").exists()
 
 
-@pytest.mark.parametrize("script", ["idqn.py", "vdn_ca.py"])
+@pytest.mark.parametrize("script", ["idqn.py", "vdn_ca.py", "iqf_mqf_ca.py", "maddpg.py"])
 def test_bad_detection_is_a_one_line_error(run_main, tmp_path, script):
     code, err = run_main(script, tmp_path, "--detection", "psychic")
     assert code == 2 and "invalid choice 'psychic' for argument '--detection'" in err.strip().splitlines()[-1]
+    code, err = run_main(script, tmp_path, "--detection", "behaviour", "--detection-threshold", "0")
+    assert code == 2 and err == "error: --detection-threshold and --return-threshold must be > 0\n"
+    assert not (tmp_path / "runs").exists()
 
 
 @pytest.mark.parametrize("script", ["idqn.py", "vdn_ca.py", "iqf_mqf_ca.py", "maddpg.py"])
@@ -151,7 +153,7 @@ def test_help_lists_the_detection_and_malfunction_options(script):
     out = subprocess.run([sys.executable, os.path.join(REPO, script), "--help"], capture_output=True, text=True,
                          timeout=120).stdout  # fmt: skip
     assert "--malfunction-mode" in out
-    assert ("--detection {oracle,behaviour,return}" in out) == (script in ("idqn.py", "vdn_ca.py"))
+    assert "--detection {oracle,behaviour,return}" in out and "--detection-threshold" in out
 
 
 @pytest.mark.parametrize("mode", ["weak", "noisy", "reversed"])
@@ -264,3 +266,71 @@ def test_bad_malfunction_schedules_are_one_line_errors(run_main, tmp_path, later
                          "--later-malfunctions", *later, "--run-name", "x")  # fmt: skip
     assert code == 2 and err.startswith("error:") and err.count("\n") == 1
     assert not (tmp_path / "runs").exists()
+
+
+# --- detection in the Ant scripts ---------------------------------------------------------------------------
+ANT_TINY = ["--total-episodes", "16", "--malfunction-episode", "10", "--eval-every", "8", "--eval-episodes", "1"]
+ANT_TINY += ["--test-episodes", "1", "--max-episode-steps", "30", "--learning-starts", "40", "--batch-size", "16"]
+ANT_TINY += ["--buffer-size", "2000", "--checkpoint-every", "15", "--hidden-size", "32", "--keep-checkpoint"]
+
+
+@pytest.fixture
+def small_fit(monkeypatch):
+    """The detector's fit window shrunk to these short runs (150 steps, 20 left out, a refit every 2 episodes)."""
+    monkeypatch.setattr(detection, "FIT_WINDOW", 150)
+    monkeypatch.setattr(detection, "FIT_MARGIN", 20)
+    monkeypatch.setattr(detection, "REFIT_EVERY", 2)
+
+
+@pytest.mark.parametrize("script", ["iqf_mqf_ca.py", "maddpg.py"])
+def test_an_ant_script_with_detection_names_the_failed_leg(monkeypatch, tmp_path, small_fit, script):
+    """In this interpreter (the fixture's small fit window reaches the script's detection module). CA-MQF's
+    detector finds the zero leg itself; MADDPG's actors, untrained after 300 steps, move too erratically for
+    a 150-step fit, so there the alarm is forced at episode 11 to check how the script reacts to it."""
+    import runpy
+
+    extra = ["--n-action-samples", "64"] if script == "iqf_mqf_ca.py" else []
+    if script == "maddpg.py":
+        real = detection.Detector.episode_end
+
+        def forced(self, team_return, episode, global_step):
+            real(self, team_return, episode, global_step)
+            if episode == 11:
+                self.alarm = {"episode": episode, "global_step": global_step, "agent": "agent_1", "forced": True}
+                return self.alarm
+            return None
+
+        monkeypatch.setattr(detection.Detector, "episode_end", forced)
+    argv = [*ANT_TINY, *extra, "--detection", "behaviour", "--replay-action", "executed", "--run-name", "d"]
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "argv", [os.path.join(REPO, script), *argv])
+    runpy.run_path(os.path.join(REPO, script), run_name="__main__")
+    rows = [json.loads(line) for line in (tmp_path / "runs" / "d" / "eval.jsonl").read_text().splitlines()]
+    alarms = [r for r in rows if r["kind"] == "alarm"]
+    assert alarms and alarms[0]["agent"] == "agent_1" and alarms[0]["phase"] == "after"
+    assert 10 < alarms[0]["episode"] <= 13  # within three 30-step episodes of the failure at episode 10
+    import torch
+
+    ckpt = torch.load(tmp_path / "runs" / "d" / "checkpoint.pt", weights_only=True)
+    assert ckpt["loop"]["reacted"] and ckpt["loop"]["named"] == 1
+    actions = ckpt["memory"]["actions"][1]  # agent_1's stored actions: zero only after the alarm
+    after_alarm = alarms[0]["global_step"] - (ckpt["loop"]["global_step"] - len(actions))
+    assert (actions[after_alarm:] == 0).all() and (actions[: 10 * 30] != 0).all()
+
+
+def test_a_branch_from_a_trained_team_detects_the_failure(monkeypatch, tmp_path, small_fit):
+    """An oracle run writes malfunction.pt; a branch with --detection fits the detector on the checkpoint's
+    replay at once and names the leg, and its healthy rows are the source's."""
+    import runpy
+
+    script = os.path.join(REPO, "iqf_mqf_ca.py")
+    monkeypatch.chdir(tmp_path)
+    for argv in (["--run-name", "src", "--malfunction-checkpoint"],
+                 ["--run-name", "b", "--branch-from", "runs/src/malfunction.pt", "--detection", "behaviour"]):  # fmt: skip
+        monkeypatch.setattr(sys, "argv", [script, *ANT_TINY, "--n-action-samples", "64", *argv])
+        runpy.run_path(script, run_name="__main__")
+    rows = [json.loads(line) for line in (tmp_path / "runs" / "b" / "eval.jsonl").read_text().splitlines()]
+    alarms = [r for r in rows if r["kind"] == "alarm"]
+    assert len(alarms) == 1 and alarms[0]["agent"] == "agent_1" and 10 < alarms[0]["episode"] <= 13
+    source = [json.loads(line) for line in (tmp_path / "runs" / "src" / "eval.jsonl").read_text().splitlines()]
+    assert [r for r in rows if r["phase"] == "before"] == [r for r in source if r["phase"] == "before"]
