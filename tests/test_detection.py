@@ -334,3 +334,31 @@ def test_a_branch_from_a_trained_team_detects_the_failure(monkeypatch, tmp_path,
     assert len(alarms) == 1 and alarms[0]["agent"] == "agent_1" and 10 < alarms[0]["episode"] <= 13
     source = [json.loads(line) for line in (tmp_path / "runs" / "src" / "eval.jsonl").read_text().splitlines()]
     assert [r for r in rows if r["phase"] == "before"] == [r for r in source if r["phase"] == "before"]
+
+
+def test_the_detection_probe_reads_real_checkpoints_and_refuses_others(monkeypatch, tmp_path, small_fit):
+    """tools/detection_probe.py on a tiny run's malfunction.pt (policy) and checkpoint.pt (replay)."""
+    import runpy
+
+    import torch
+
+    sys.path.insert(0, os.path.join(REPO, "tools"))
+    import detection_probe
+
+    script = os.path.join(REPO, "iqf_mqf_ca.py")
+    monkeypatch.chdir(tmp_path)
+    argv = [*ANT_TINY, "--n-action-samples", "64", "--run-name", "r", "--malfunction-checkpoint"]
+    monkeypatch.setattr(sys, "argv", [script, *argv])
+    runpy.run_path(script, run_name="__main__")
+    point = detection_probe.load("runs/r/malfunction.pt")
+    policy = detection_probe.probe_policy(point, healthy_episodes=2, failure_episodes=2, agent="agent_1", threshold=20)
+    assert policy["healthy_steps"] > 0 and set(policy) >= {"zero", "weak", "noisy", "reversed", "lock"}
+    assert policy["zero"]["named"] in (None, "agent_1") and policy["zero"]["steps"] > 0
+    failure = json.loads((tmp_path / "runs" / "r" / "summary.json").read_text())["before"]["global_step"]
+    replay = detection_probe.probe_replay(detection_probe.load("runs/r/checkpoint.pt"), failure, threshold=20)
+    assert replay["healthy_steps"] == failure - 170 and isinstance(replay["false_alarms"], int)
+    torch.save({"script": "maddpg.py", "format": 3, "memory": {}}, tmp_path / "other.pt")
+    for path, message in (("other.pt", "is from maddpg.py format 3"), ("none.pt", "no file at none.pt")):
+        proc = subprocess.run([sys.executable, os.path.join(REPO, "tools", "detection_probe.py"), "policy", path],
+                              cwd=tmp_path, capture_output=True, text=True, timeout=120)  # fmt: skip
+        assert proc.returncode == 2 and proc.stderr.startswith("error:") and message in proc.stderr

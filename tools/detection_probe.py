@@ -1,0 +1,176 @@
+"""How well detection.py's Ant detector finds a failed leg of a trained team, offline (no learning).
+
+    python tools/detection_probe.py policy runs/mqf_1/malfunction.pt --out results/detection_ant/policy_1.json
+    python tools/detection_probe.py replay runs/ca-mqf_2/checkpoint.pt --failure-step 613884
+
+policy: the checkpoint's greedy policy (an iqf_mqf_ca.py malfunction.pt, model.pt or checkpoint.pt) acts with
+its training exploration noise; the detector is fitted as the scripts fit it, on the checkpoint's replay (the
+FIT_WINDOW transitions ending FIT_MARGIN steps before its end); then --healthy-episodes healthy episodes count
+false alarms, and for each leg mode --failure-episodes episodes with --agent's leg failed give the steps to
+the first alarm and the agent it names (the statistics restart for each mode).
+replay: the scripts' refit protocol (a refit every REFIT_EVERY episodes, taken as REFIT_EVERY x
+max_episode_steps steps) replayed over a checkpoint's replay memory that spans the failure at --failure-step
+(the global step of the run's "before" test row): false alarms before it, the first alarm after it.
+Files load with torch.load(weights_only=True); a file of another script or format is a one-line error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+
+import numpy as np
+import torch
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+import detection  # noqa: E402
+import iqf_mqf_ca as qf_script  # noqa: E402
+
+MODES = (("zero", None), ("weak", 0.25), ("noisy", 0.5), ("reversed", None), ("lock", None))
+
+
+def load(path: str) -> dict:
+    if not os.path.isfile(path):
+        raise ValueError(f"no file at {path}")
+    try:
+        saved = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # a pickle that needs code to load, or not a torch file at all
+        raise ValueError(f"{path} is not a checkpoint this tool reads ({str(e).splitlines()[0][:120]})") from None
+    found = (saved.get("script"), saved.get("format"))
+    if found != (qf_script.SCRIPT, qf_script.CHECKPOINT_FORMAT):
+        raise ValueError(f"{path} is from {found[0]} format {found[1]}, not {qf_script.SCRIPT} format "
+                         f"{qf_script.CHECKPOINT_FORMAT}")  # fmt: skip
+    if "memory" not in saved:
+        raise ValueError(f"{path} holds no replay memory (use a malfunction.pt or checkpoint.pt)")
+    return saved
+
+
+def chronological(memory: dict) -> dict[str, np.ndarray]:
+    """The replay's transitions oldest first (the memory is circular at memory['pos'])."""
+    size, pos = len(memory["rewards"]), int(memory["pos"])
+    order = np.r_[pos:size, 0:pos] if size == memory["obs"].shape[1] else np.arange(size)
+    return {k: memory[k].numpy()[:, order] for k in ("obs", "actions", "next_obs")}
+
+
+def cusum_alarms(detector: detection.DynamicsDetector, obs, actions, next_obs) -> list[tuple[int, int]]:
+    """Feed transitions (n_agents, T, .) one by one; every crossing is an alarm (step, agent), then restart."""
+    alarms = []
+    for t in range(obs.shape[1]):
+        detector.step(obs[:, t], actions[:, t], next_obs[:, t])
+        if detector.crossed_at is not None:
+            alarms.append((t, detector.crossed_by))
+            detector.stat, detector.crossed_at, detector.crossed_by = [0.0] * detector.n_agents, None, None
+    return alarms
+
+
+def probe_policy(saved: dict, healthy_episodes: int, failure_episodes: int, agent: str, threshold: float) -> dict:
+    fields = {f.name for f in dataclasses.fields(qf_script.Args)}
+    args = qf_script.Args(**{k: v for k, v in saved["args"].items() if k in fields})
+    env = qf_script.make_env(args)
+    basis = qf_script.Basis(args.basis, env.act_dim, args.rank)
+    qf = qf_script.StackedQFunctionals(env.n_agents, env.obs_dim, basis.n_features, args.hidden_size)
+    qf.load_state_dict(saved["nets"]["qf"])
+    rng, generator = np.random.default_rng(args.seed), torch.Generator().manual_seed(args.seed)
+    detector = detection.DynamicsDetector(env.n_agents, threshold)
+    replay = chronological(saved["memory"])
+    end = replay["obs"].shape[1] - detection.FIT_MARGIN
+    detector.fit(*(replay[k][:, end - detection.FIT_WINDOW : end] for k in ("obs", "actions", "next_obs")))
+
+    @torch.no_grad()
+    def act(obs):
+        samples = torch.empty(args.n_action_samples, env.act_dim).uniform_(-1, 1, generator=generator)
+        a = qf_script.greedy_actions(qf(torch.as_tensor(obs).unsqueeze(1)), samples, basis).squeeze(1).numpy()
+        return np.clip(a + rng.normal(0.0, args.exploration_noise, a.shape), -1.0, 1.0)
+
+    def play(episodes: int, first_seed: int):
+        steps = [[], [], []]
+        for e in range(episodes):
+            obs, _ = env.reset(seed=first_seed + e)
+            while True:
+                a = act(obs)
+                next_obs, _, terminated, truncated, _ = env.step(a)
+                for part, x in zip(steps, (obs, a, next_obs), strict=True):
+                    part.append(x)
+                obs = next_obs
+                if terminated or truncated:
+                    break
+        return [np.stack(part, 1) for part in steps]
+
+    healthy = play(healthy_episodes, 10_000)
+    out = {"seed": args.seed, "threshold": threshold, "agent": agent, "healthy_steps": healthy[0].shape[1]}
+    out["healthy_alarms"] = cusum_alarms(detector, *healthy)
+    for mode, strength in MODES:
+        detector.stat, detector.crossed_at, detector.crossed_by = [0.0] * env.n_agents, None, None
+        env.set_malfunction(agent, mode, strength=strength)
+        failed = play(failure_episodes, 20_000)
+        env.set_malfunction(None)
+        alarms = cusum_alarms(detector, *failed)
+        first = alarms[0] if alarms else None
+        out[mode] = {"steps": failed[0].shape[1], "first_alarm_step": first and first[0] + 1,
+                     "named": first and env.agents[first[1]], "alarms": len(alarms)}  # fmt: skip
+    env.close()
+    return out
+
+
+def probe_replay(saved: dict, failure_step: int, threshold: float) -> dict:
+    replay = chronological(saved["memory"])
+    total = replay["obs"].shape[1]
+    first_step = saved["loop"]["global_step"] - total  # the global step of the oldest transition
+    failure = failure_step - first_step
+    needed, every = (
+        detection.FIT_WINDOW + detection.FIT_MARGIN,
+        detection.REFIT_EVERY * saved["args"]["max_episode_steps"],
+    )
+    if not needed <= failure < total:
+        raise ValueError(f"--failure-step {failure_step} is not inside the replay (steps {first_step + needed} to "
+                         f"{first_step + total - 1} can be probed)")  # fmt: skip
+    detector = detection.DynamicsDetector(replay["obs"].shape[0], threshold)
+    alarms = []
+    for start in range(needed, total, every):
+        fit = slice(start - needed, start - detection.FIT_MARGIN)
+        detector.fit(*(replay[k][:, fit] for k in ("obs", "actions", "next_obs")))
+        chunk = slice(start, min(start + every, total))
+        alarms += [(start + t - failure, a) for t, a in cusum_alarms(detector, *(replay[k][:, chunk] for k in
+                                                                                 ("obs", "actions", "next_obs")))]  # fmt: skip
+    before, after = [a for a in alarms if a[0] < 0], [a for a in alarms if a[0] >= 0]
+    return {"threshold": threshold, "healthy_steps": failure - needed, "false_alarms": len(before),
+            "first_false_alarms": before[:5], "first_alarm_after_failure": after[0] if after else None}  # fmt: skip
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("kind", choices=("policy", "replay"), help="what to probe (see the module docstring)")
+    parser.add_argument("path", help="an iqf_mqf_ca.py malfunction.pt or checkpoint.pt")
+    parser.add_argument("--threshold", type=float, default=20.0, help="the CUSUM threshold h (the scripts' 20)")
+    parser.add_argument("--healthy-episodes", type=int, default=40, help="policy: healthy episodes")
+    parser.add_argument("--failure-episodes", type=int, default=5, help="policy: episodes per leg mode")
+    parser.add_argument("--agent", default="agent_1", help="policy: the leg that fails")
+    parser.add_argument("--failure-step", type=int, help="replay: the global step at which the leg failed")
+    parser.add_argument("--out", help="also write the numbers to this JSON file")
+    cli = parser.parse_args()
+    try:
+        if cli.threshold <= 0 or min(cli.healthy_episodes, cli.failure_episodes) < 1:
+            raise ValueError("--threshold must be > 0 and the episode counts >= 1")
+        if cli.kind == "replay" and cli.failure_step is None:
+            raise ValueError("replay needs --failure-step")
+        saved = load(cli.path)
+        if cli.kind == "policy":
+            result = probe_policy(saved, cli.healthy_episodes, cli.failure_episodes, cli.agent, cli.threshold)
+        else:
+            result = probe_replay(saved, cli.failure_step, cli.threshold)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+    print(json.dumps(result, indent=1))
+    if cli.out:
+        os.makedirs(os.path.dirname(cli.out) or ".", exist_ok=True)
+        with open(cli.out, "w") as f:
+            json.dump(result | {"file": os.path.basename(cli.path), "kind": cli.kind}, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
