@@ -710,7 +710,9 @@ class MaMuJoCoTeam:
 
         self._orig_jnt_range = self.model.jnt_range.copy()
         self._orig_jnt_limited = self.model.jnt_limited.copy()
-        self.malfunctioning: str | None = None
+        self.malfunctioning: str | None = None  # the first failed leg; `failed` lists them all
+        self.failed: tuple[str, ...] = ()
+        self._held: dict[str, np.ndarray] = {}  # lock mode: each locked leg's held angles
         self.malfunction_mode = "zero"
         self.malfunction_strength: float | None = None
         self.lock_angles: np.ndarray | None = None
@@ -722,12 +724,14 @@ class MaMuJoCoTeam:
         self._paint_legs()
 
     # --- malfunction ----------------------------------------------------------------------------------
-    def set_malfunction(self, agent: str | None, mode: str = "zero", lock_angles=None, strength=None) -> None:
-        """Fail `agent`'s leg. zero: limp, zero torque; lock: zero torque and the joints held at their current
-        angles (or at `lock_angles`, to restore a checkpointed failure); weak: its torques scaled by
-        `strength` in [0, 1] (default 0.25); noisy: Gaussian noise of std `strength` (default 0.5) added to
-        its torques, clipped to [-1, 1] (from the env's np_random, seeded by reset); reversed: its torques'
-        signs flipped (an adversarial leg). None clears it and restores the model."""
+    def set_malfunction(self, agent: str | Sequence[str] | None, mode: str = "zero", lock_angles=None,
+                        strength=None) -> None:  # fmt: skip
+        """Fail `agent`'s leg (a sequence: each of theirs, in the order they failed). zero: limp, zero torque;
+        lock: zero torque and the joints held at their current angles (or at `lock_angles`, the legs' angles
+        concatenated, to restore a checkpointed failure; a leg already locked keeps its angles); weak: its
+        torques scaled by `strength` in [0, 1] (default 0.25); noisy: Gaussian noise of std `strength` (default
+        0.5) added to its torques, clipped to [-1, 1] (from the env's np_random, seeded by reset); reversed: its
+        torques' signs flipped (an adversarial leg). None (or []) clears it and restores the model."""
         if mode in DEFAULT_STRENGTH:
             strength = DEFAULT_STRENGTH[mode] if strength is None else strength
             ok = _is_finite_number(strength) and (0 <= strength <= 1 if mode == "weak" else strength > 0)
@@ -735,17 +739,25 @@ class MaMuJoCoTeam:
                 need = "a factor in [0, 1]" if mode == "weak" else "a noise std > 0"
                 raise ValueError(f"malfunction mode {mode!r} needs {need}, got {strength!r}")
         self.malfunction_strength = strength if mode in DEFAULT_STRENGTH else None
-        if agent is not None and agent not in self.agents:
-            raise ValueError(f"unknown agent {agent!r} for the malfunction; agents are {', '.join(self.agents)}")
+        agents = [agent] if isinstance(agent, str) else list(agent or [])
+        for a in agents:
+            if a not in self.agents:
+                raise ValueError(f"unknown agent {a!r} for the malfunction; agents are {', '.join(self.agents)}")
+        if len(set(agents)) != len(agents):
+            raise ValueError(f"a leg can fail only once, got {agents}")
         if mode not in MALFUNCTION_MODES:
             raise ValueError(f"unknown malfunction mode {mode!r}; choose one of {', '.join(MALFUNCTION_MODES)}")
         m = self.model
-        if agent is not None and mode == "lock":
-            dead = self.actuators[agent]
+        if agents and mode == "lock":
+            dead = np.concatenate([self.actuators[a] for a in agents])
             if not (m.actuator_trntype[dead] == 0).all():  # 0 = mjTRN_JOINT
-                raise ValueError(f"lock mode needs joint actuators; {agent} drives a tendon or site")
+                raise ValueError(f"lock mode needs joint actuators; {', '.join(agents)} drive a tendon or site")
             joints = m.actuator_trnid[dead, 0]
-            angles = self.data.qpos[m.jnt_qposadr[joints]] if lock_angles is None else lock_angles
+            if lock_angles is None:  # now, but a leg that is locked already stays where it is held
+                held = dict(self._held) if self.malfunction_mode == "lock" else {}
+                angles = np.concatenate([held.get(a, self.joint_angles(a)) for a in agents])
+            else:
+                angles = lock_angles
             try:
                 angles = np.array(angles, dtype=np.float64)
             except (TypeError, ValueError):
@@ -755,12 +767,16 @@ class MaMuJoCoTeam:
 
         m.jnt_range[:] = self._orig_jnt_range
         m.jnt_limited[:] = self._orig_jnt_limited
-        self.malfunctioning, self.malfunction_mode = agent, mode
-        self._dead = None if agent is None else self.actuators[agent]
+        self.failed, self.malfunction_mode = tuple(agents), mode
+        self.malfunctioning = agents[0] if agents else None
+        self._dead = np.concatenate([self.actuators[a] for a in agents]) if agents else None
         self.lock_angles = self._lock_qpos = self._lock_dof = None
+        self._held = {}
         self._paint_legs()
-        if agent is not None and mode == "lock":
+        if agents and mode == "lock":
             self.lock_angles = angles
+            ends = np.cumsum([len(self.actuators[a]) for a in agents])[:-1]
+            self._held = dict(zip(agents, np.split(angles, ends), strict=True))
             self._lock_qpos, self._lock_dof = m.jnt_qposadr[joints], m.jnt_dofadr[joints]
             # A zero-width joint range: MuJoCo's limit constraint holds the joint (drift ~0.002 rad measured).
             m.jnt_range[joints] = np.stack([angles, angles], axis=1)
@@ -782,7 +798,7 @@ class MaMuJoCoTeam:
         m = self.model
         for i, agent in enumerate(self.agents):
             bodies = m.jnt_bodyid[m.actuator_trnid[self.actuators[agent], 0]]
-            colour = FAILED_LEG_COLOUR if agent == self.malfunctioning else LEG_COLOURS[i % len(LEG_COLOURS)]
+            colour = FAILED_LEG_COLOUR if agent in self.failed else LEG_COLOURS[i % len(LEG_COLOURS)]
             m.geom_rgba[np.isin(m.geom_bodyid, bodies)] = colour
 
     def _hold_lock(self) -> None:
@@ -939,8 +955,8 @@ class TeamParallelEnv(pettingzoo.ParallelEnv):
     def action_space(self, agent):
         return self.action_spaces[agent]
 
-    def set_malfunction(self, agent: str | None, mode: str = "zero", lock_angles=None) -> None:
-        """Fail `agent`'s leg ("zero" or "lock"), or clear the failure with None (MaMuJoCoTeam's)."""
+    def set_malfunction(self, agent: str | Sequence[str] | None, mode: str = "zero", lock_angles=None) -> None:
+        """Fail `agent`'s leg (or several), or clear the failure with None (MaMuJoCoTeam's)."""
         self.team.set_malfunction(agent, mode, lock_angles)
 
     def reset(self, seed=None, options=None):

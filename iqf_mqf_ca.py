@@ -37,7 +37,7 @@ from torch.utils.tensorboard import SummaryWriter
 
 import detection
 import envs
-from relational import graph_pair
+from relational import graph_sequence
 
 
 @dataclass
@@ -92,6 +92,8 @@ class Args:
     """zero: the leg's torques are zero (the authors' code); lock: its joints are held where they were"""
     malfunction_strength: float | None = None
     """weak: the torque factor in [0, 1] (default 0.25); noisy: the std of the noise added to it (default 0.5)"""
+    later_malfunctions: tuple[str, ...] = ()
+    """more failures after the first, AGENT@EPISODE each (e.g. agent_3@12000): that leg fails too, same mode"""
     detection: Literal["oracle", "behaviour", "return"] = "oracle"
     """who tells the team: oracle (the schedule, the paper's assumption) or detection.py from what the team
     observes: behaviour (a leg whose torques stop moving it as before) or return (a drop of the team return)"""
@@ -259,7 +261,7 @@ def provenance() -> dict:
 BRANCH = {"algo", "relational_graph", "malfunction_mode", "malfunction_agent", "replay_action", "branch_from"}
 BRANCH |= {"malfunction_checkpoint", "exp_name"}  # what a branch from a malfunction.pt may change besides RESUMABLE
 BRANCH |= {"max_grad_norm", "target_value", "top_fraction"}  # post-malfunction stabilisers, for ablations
-BRANCH |= {"detection", "detection_threshold", "return_threshold"}  # detect the failure from a trained team
+BRANCH |= {"detection", "detection_threshold", "return_threshold", "later_malfunctions"}  # a trained team
 METHODS = {"iqf": "IQF", "mqf": "MQF", "ca-mqf": "CA-MQF"}
 
 
@@ -453,12 +455,12 @@ def td_terms(q_taken, next_v, rewards, terminated, gamma: float, mixing: torch.T
 
 
 def mixing_weights(algo: str, graphs, device) -> tuple:
-    """(before, after) the team reacts to the failure: None for IQF's independent losses, all ones for MQF,
-    the relational graphs' column sums for CA-MQF."""
+    """One mixing per stage (healthy, after the first failure the team reacts to, ...): None for IQF's
+    independent losses, all ones for MQF, the relational graphs' column sums for CA-MQF."""
     if algo == "iqf":
-        return (None, None)
+        return (None,) * len(graphs)
     if algo == "mqf":
-        return (torch.ones(len(graphs[0].agents), device=device),) * 2
+        return (torch.ones(len(graphs[0].agents), device=device),) * len(graphs)
     return tuple(torch.as_tensor(g.coefficients, dtype=torch.float32, device=device) for g in graphs)
 
 
@@ -497,7 +499,9 @@ if __name__ == "__main__":
             raise ValueError(f"{source_dir}/eval.jsonl has fewer rows than its checkpoint recorded")
         env, eval_env = make_env(args), make_env(args)
         check_args(args, env.agents)
-        graphs = graph_pair(args.relational_graph, env.agents, args.malfunction_agent)
+        schedule = envs.malfunction_schedule(args.malfunction_agent, args.malfunction_episode,
+                                             args.later_malfunctions, env.agents, args.total_episodes)  # fmt: skip
+        graphs = graph_sequence(args.relational_graph, env.agents, [a for _, a in schedule])
         lock = take_lock(run_dir)
     except (ValueError, OSError) as e:
         fail(e)
@@ -510,7 +514,7 @@ if __name__ == "__main__":
     torch.set_num_threads(args.torch_threads)
     rng = np.random.default_rng(args.seed)  # warm-up actions, exploration noise, minibatch indices
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-    n_agents, act_dim, failed = env.n_agents, env.act_dim, env.agents.index(args.malfunction_agent)
+    n_agents, act_dim = env.n_agents, env.act_dim
 
     # ALGO LOGIC: networks, optimizer, mixing weights, acting
     basis = Basis(args.basis, act_dim, args.rank).to(device)
@@ -543,32 +547,31 @@ if __name__ == "__main__":
         {},
         [],
     )
-    reacted, named = False, failed  # whether the team has reacted to a failure (oracle: at once), and to whose
+    named = []  # the legs the team has reacted to (the oracle: each at its failure; else the detector's alarms)
     if checkpoint is not None:
         loop = restore_state(checkpoint, nets, optimizers, memory, rng)
         global_step, episode, n_updates, eval_lines, wall_time_s, malfunction, tests, window = (
             loop[k] for k in ("global_step", "episode", "n_updates", "eval_lines", "wall_time_s", "malfunction",
                               "tests", "window"))  # fmt: skip
-        reacted = bool(loop.get("reacted", malfunction) or (branch and detector is None))  # oracle: told at once
-        named = loop.get("named", failed)
+        first = [env.agents.index(args.malfunction_agent)]  # a checkpoint of an older format has no "named"
+        named = loop.get("named", first if malfunction else []) or (first if branch and detector is None else [])
         if detector is not None and "detector" in loop:
             detector.load_state_dict(loop["detector"])
-        if named != failed:  # the detector named another agent than the schedule broke
-            graphs = graph_pair(args.relational_graph, env.agents, env.agents[named])
-            mixing = mixing_weights(args.algo, graphs, device)
+        if detector is not None and named:  # the graphs follow the detector's names
+            mixing = mixing_weights(args.algo, graph_sequence(args.relational_graph, env.agents,
+                                                              [env.agents[i] for i in named]), device)  # fmt: skip
         with open(eval_path + ".tmp", "w") as f:
             f.writelines(eval_rows[:eval_lines])  # rows written after the checkpoint are redone
         os.replace(eval_path + ".tmp", eval_path)
         for name in os.listdir(source_dir) if branch else []:  # a branch shows its pre-malfunction curves too
             if name.startswith("events.out.tfevents."):
                 shutil.copy(os.path.join(source_dir, name), run_dir)
-    if branch or malfunction:  # the leg fails as it did in the run that wrote the checkpoint
+    broken = [agent for at, agent in schedule if at <= episode] if checkpoint is not None else []  # the world's
+    if branch or malfunction:  # the legs fail as they did in the run that wrote the checkpoint
         lock_angles = checkpoint["joint_angles"][args.malfunction_agent] if branch else checkpoint["lock_angles"]
-        malfunction = True
-        env.set_malfunction(args.malfunction_agent, args.malfunction_mode, lock_angles, args.malfunction_strength)
-        eval_env.set_malfunction(
-            args.malfunction_agent, args.malfunction_mode, env.lock_angles, args.malfunction_strength
-        )
+        malfunction, broken = True, broken or [args.malfunction_agent]
+        env.set_malfunction(broken, args.malfunction_mode, lock_angles, args.malfunction_strength)
+        eval_env.set_malfunction(broken, args.malfunction_mode, env.lock_angles, args.malfunction_strength)
     if not args.resume:
         config = asdict(args) | {"method": METHODS[args.algo], "env_id": env_id, "agents": list(env.agents)}
         with open(os.path.join(run_dir, "config.json"), "w") as f:
@@ -593,7 +596,7 @@ if __name__ == "__main__":
             actions = rng.uniform(-1, 1, (n_agents, act_dim))
         next_obs, reward, terminated, truncated, info = env.step(actions)
         stored = actions
-        if reacted and args.replay_action == "executed":  # ALGO LOGIC: the failed leg's torque was zero
+        if named and args.replay_action == "executed":  # ALGO LOGIC: the failed leg's torque was zero
             stored = actions.copy()
             stored[named] = 0.0
         memory.add(obs, stored, reward, next_obs, terminated)  # a truncated episode still bootstraps
@@ -613,7 +616,7 @@ if __name__ == "__main__":
             with torch.autocast(device.type, torch.bfloat16, enabled=args.bf16):
                 coeffs = qf(b["obs"])
             q_taken = (coeffs.float() * basis(b["actions"])).sum(-1)
-            q, y = td_terms(q_taken, next_v, b["rewards"], b["terminated"], args.gamma, mixing[reacted])
+            q, y = td_terms(q_taken, next_v, b["rewards"], b["terminated"], args.gamma, mixing[len(named)])
             loss = td_loss(q, y, args.td_loss, args.huber_delta)
             optimizer.zero_grad()
             loss.backward()
@@ -638,7 +641,7 @@ if __name__ == "__main__":
         window.append(ep_return)
         writer.add_scalar("charts/episodic_return", ep_return, global_step)
         kinds = [("eval", args.eval_episodes, 1)] * (episode % args.eval_every == 0)
-        kinds += [("test", args.test_episodes, 2)] * (episode in (args.malfunction_episode, args.total_episodes))
+        kinds += [("test", args.test_episodes, 2)] * (episode in (*[at for at, _ in schedule], args.total_episodes))
         for kind, n_episodes, stream in kinds:
             generator = torch.Generator(device).manual_seed(envs.episode_seed(args.seed, stream, episode))
             row = {
@@ -661,24 +664,25 @@ if __name__ == "__main__":
             window = []
         loop = dict(global_step=global_step, episode=episode, n_updates=n_updates, eval_lines=eval_lines,
                     wall_time_s=wall_time_s + time.time() - start_time, tests=tests, window=window,
-                    reacted=reacted, named=named)  # fmt: skip
+                    named=named)  # fmt: skip
         loop |= {"detector": detector.state_dict()} if detector is not None else {}
         if episode == args.malfunction_episode:
             if args.malfunction_checkpoint:  # the point where MQF and CA-MQF (or two leg modes) part ways
                 state = training_state(args, nets, optimizers, memory, rng, malfunction=False, **loop)
                 joint_angles = {a: None if (v := env.joint_angles(a)) is None else v.tolist() for a in env.agents}
                 save_checkpoint(os.path.join(run_dir, "malfunction.pt"), state | {"joint_angles": joint_angles})
-            env.set_malfunction(args.malfunction_agent, args.malfunction_mode, strength=args.malfunction_strength)
-            eval_env.set_malfunction(
-                args.malfunction_agent, args.malfunction_mode, env.lock_angles, args.malfunction_strength
-            )
-            malfunction = True
+        for at, agent in schedule:  # the world: a leg breaks (a locked one where it is now)
+            if episode == at:
+                malfunction, broken = True, broken + [agent]
+                env.set_malfunction(broken, args.malfunction_mode, strength=args.malfunction_strength)
+                eval_env.set_malfunction(broken, args.malfunction_mode, env.lock_angles, args.malfunction_strength)
         alarm = None if detector is None else detector.episode_end(ep_return, episode, global_step)
-        if alarm or (detector is None and malfunction and not reacted):  # the team is told, or finds out
-            reacted = True  # ALGO LOGIC: the relational graph switches (mixing[True])
+        told = detector is None and len(named) < len(schedule) and episode == schedule[len(named)][0]
+        if alarm or told:  # the team is told, or finds out
+            named = named + [env.agents.index(alarm["agent"] if alarm else schedule[len(named)][1])]
+            # ALGO LOGIC: the relational graph moves on (mixing[len(named)])
             if alarm:
-                named = env.agents.index(alarm["agent"])
-                graphs = graph_pair(args.relational_graph, env.agents, alarm["agent"])
+                graphs = graph_sequence(args.relational_graph, env.agents, [env.agents[i] for i in named])
                 mixing = mixing_weights(args.algo, graphs, device)
                 with open(eval_path, "a") as f:
                     f.write(json.dumps({"kind": "alarm", "phase": ("before", "after")[malfunction]} | alarm) + "\n")
@@ -688,7 +692,8 @@ if __name__ == "__main__":
                 print(f"episode {episode}: the detector names {alarm['agent']}", flush=True)
         if detector is not None:
             detection.refit(detector, memory, episode)
-            loop |= dict(eval_lines=eval_lines, reacted=reacted, named=named, detector=detector.state_dict())
+            loop |= dict(eval_lines=eval_lines, detector=detector.state_dict())
+        loop["named"] = named
         stopping = bool(STOP) and episode < args.total_episodes
         if stopping or (args.checkpoint_every and episode % args.checkpoint_every == 0 and episode < args.total_episodes):  # fmt: skip
             state = training_state(args, nets, optimizers, memory, rng, malfunction=malfunction, **loop)

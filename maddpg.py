@@ -87,6 +87,8 @@ class Args:
     """zero: the leg's torques are zero (the authors' code); lock: its joints are held where they were"""
     malfunction_strength: float | None = None
     """weak: the torque factor in [0, 1] (default 0.25); noisy: the std of the noise added to it (default 0.5)"""
+    later_malfunctions: tuple[str, ...] = ()
+    """more failures after the first, AGENT@EPISODE each (e.g. agent_3@12000): that leg fails too, same mode"""
     detection: Literal["oracle", "behaviour", "return"] = "oracle"
     """who tells the team (only --replay-action executed listens): oracle (the schedule) or detection.py from
     what the team observes: behaviour (a leg whose torques stop moving it as before) or return (its drop)"""
@@ -405,6 +407,8 @@ if __name__ == "__main__":
             raise ValueError(f"{eval_path} has fewer rows than its checkpoint recorded")
         env, eval_env = make_env(args), make_env(args)
         check_args(args, env.agents)
+        schedule = envs.malfunction_schedule(args.malfunction_agent, args.malfunction_episode,
+                                             args.later_malfunctions, env.agents, args.total_episodes)  # fmt: skip
         lock = take_lock(run_dir)
     except (ValueError, OSError) as e:
         fail(e)
@@ -417,7 +421,7 @@ if __name__ == "__main__":
     torch.set_num_threads(args.torch_threads)
     rng = np.random.default_rng(args.seed)  # warm-up actions, exploration noise, minibatch indices
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-    n_agents, act_dim, failed = env.n_agents, env.act_dim, env.agents.index(args.malfunction_agent)
+    n_agents, act_dim = env.n_agents, env.act_dim
 
     # ALGO LOGIC: actors, centralized critics, their targets and optimizers, acting
     use_state = args.critic_input == "state"
@@ -456,25 +460,22 @@ if __name__ == "__main__":
         {},
         [],
     )
-    reacted, named = False, failed  # whether the team has reacted to a failure (oracle: at once), and to whose
+    named = []  # the legs the team has reacted to (the oracle: each at its failure; else the detector's alarms)
     if checkpoint is not None:
         loop = restore_state(checkpoint, nets, optimizers, memory, rng)
         global_step, episode, n_updates, eval_lines, wall_time_s, malfunction, tests, window = (
             loop[k] for k in ("global_step", "episode", "n_updates", "eval_lines", "wall_time_s", "malfunction",
                               "tests", "window"))  # fmt: skip
-        reacted, named = loop.get("reacted", malfunction), loop.get("named", failed)
+        named = loop.get("named", [env.agents.index(args.malfunction_agent)] if malfunction else [])
         if detector is not None:
             detector.load_state_dict(loop["detector"])
         with open(eval_path + ".tmp", "w") as f:
             f.writelines(eval_rows[:eval_lines])  # rows written after the checkpoint are redone
         os.replace(eval_path + ".tmp", eval_path)
-    if malfunction:  # the leg fails as it did before the checkpoint
-        env.set_malfunction(
-            args.malfunction_agent, args.malfunction_mode, checkpoint["lock_angles"], args.malfunction_strength
-        )
-        eval_env.set_malfunction(
-            args.malfunction_agent, args.malfunction_mode, env.lock_angles, args.malfunction_strength
-        )
+    broken = [agent for at, agent in schedule if at <= episode] if checkpoint is not None else []  # the world's
+    if malfunction:  # the legs fail as they did before the checkpoint
+        env.set_malfunction(broken, args.malfunction_mode, checkpoint["lock_angles"], args.malfunction_strength)
+        eval_env.set_malfunction(broken, args.malfunction_mode, env.lock_angles, args.malfunction_strength)
     if not args.resume:
         config = asdict(args) | {"method": METHOD, "env_id": env_id, "agents": list(env.agents)}
         with open(os.path.join(run_dir, "config.json"), "w") as f:
@@ -498,7 +499,7 @@ if __name__ == "__main__":
         state = env.state() if use_state else None
         next_obs, reward, terminated, truncated, info = env.step(actions)
         stored = actions
-        if reacted and args.replay_action == "executed":  # ALGO LOGIC: the failed leg's torque was zero
+        if named and args.replay_action == "executed":  # ALGO LOGIC: the failed leg's torque was zero
             stored = actions.copy()
             stored[named] = 0.0
         memory.add(
@@ -545,7 +546,7 @@ if __name__ == "__main__":
         window.append(ep_return)
         writer.add_scalar("charts/episodic_return", ep_return, global_step)
         kinds = [("eval", args.eval_episodes, 1)] * (episode % args.eval_every == 0)
-        kinds += [("test", args.test_episodes, 2)] * (episode in (args.malfunction_episode, args.total_episodes))
+        kinds += [("test", args.test_episodes, 2)] * (episode in (*[at for at, _ in schedule], args.total_episodes))
         for kind, n_episodes, stream in kinds:
             row = {
                 "kind": kind,
@@ -565,16 +566,16 @@ if __name__ == "__main__":
                 writer.add_scalar("eval/origin_distance", row["origin_distance"], global_step)
         if episode % args.eval_every == 0 or episode == args.malfunction_episode:
             window = []
-        if episode == args.malfunction_episode:
-            env.set_malfunction(args.malfunction_agent, args.malfunction_mode, strength=args.malfunction_strength)
-            eval_env.set_malfunction(
-                args.malfunction_agent, args.malfunction_mode, env.lock_angles, args.malfunction_strength
-            )
-            malfunction = True  # nothing else changes: MADDPG adapts from the reward alone
+        for at, agent in schedule:  # the world: a leg breaks; nothing else changes, MADDPG adapts from the reward
+            if episode == at:
+                malfunction, broken = True, broken + [agent]
+                env.set_malfunction(broken, args.malfunction_mode, strength=args.malfunction_strength)
+                eval_env.set_malfunction(broken, args.malfunction_mode, env.lock_angles, args.malfunction_strength)
         alarm = None if detector is None else detector.episode_end(ep_return, episode, global_step)
-        reacted = reacted or (detector is None and malfunction)  # the oracle tells at once
+        if detector is None and len(named) < len(schedule) and episode == schedule[len(named)][0]:
+            named = named + [env.agents.index(schedule[len(named)][1])]  # the oracle tells at once
         if alarm:  # the team finds out: from now on the named leg's replay action is zero (if executed)
-            reacted, named = True, env.agents.index(alarm["agent"])
+            named = named + [env.agents.index(alarm["agent"])]
             with open(eval_path, "a") as f:
                 f.write(json.dumps({"kind": "alarm", "phase": ("before", "after")[malfunction]} | alarm) + "\n")
             eval_lines += 1
@@ -585,7 +586,7 @@ if __name__ == "__main__":
             detection.refit(detector, memory, episode)
         loop = dict(global_step=global_step, episode=episode, n_updates=n_updates, eval_lines=eval_lines,
                     wall_time_s=wall_time_s + time.time() - start_time, tests=tests, window=window,
-                    reacted=reacted, named=named)  # fmt: skip
+                    named=named)  # fmt: skip
         loop |= {"detector": detector.state_dict()} if detector is not None else {}
         stopping = bool(STOP) and episode < args.total_episodes
         if stopping or (args.checkpoint_every and episode % args.checkpoint_every == 0 and episode < args.total_episodes):  # fmt: skip

@@ -214,6 +214,36 @@ def test_lock_angles_restore_a_checkpointed_failure():
     np.testing.assert_array_equal(team.data.qpos[team.model.jnt_qposadr[joints]], [0.1, -0.9])
 
 
+def test_two_failed_legs_and_a_lock_that_keeps_its_angles():
+    """A second leg fails later: the first one's lock keeps the angles of its own failure, the second is held
+    where it is then, and both come back from the concatenated lock_angles of a checkpoint."""
+    team = make_ant(max_episode_steps=200, terminate_upside_down=False)
+    team.reset(seed=3)
+    rng = np.random.default_rng(3)
+    for _ in range(10):
+        team.step(random_actions(team, rng))
+    team.set_malfunction("agent_1", "lock")
+    first = team.lock_angles.copy()
+    for _ in range(10):
+        team.step(random_actions(team, rng))
+    now = team.joint_angles("agent_3")
+    team.set_malfunction(["agent_1", "agent_3"], "lock")
+    np.testing.assert_array_equal(team.lock_angles, np.concatenate([first, now]))
+    assert team.failed == ("agent_1", "agent_3") and team.malfunctioning == "agent_1"
+    for _ in range(20):
+        team.step(random_actions(team, rng))
+        dead = np.concatenate([team.actuators["agent_1"], team.actuators["agent_3"]])
+        assert (team.data.ctrl[dead] == 0).all()
+    restored = make_ant()
+    restored.reset(seed=0)
+    restored.set_malfunction(["agent_1", "agent_3"], "lock", lock_angles=team.lock_angles)
+    np.testing.assert_array_equal(restored.model.jnt_range, team.model.jnt_range)
+    team.set_malfunction(["agent_0", "agent_2"], "zero")
+    assert team.lock_angles is None and (team.model.jnt_range == restored._orig_jnt_range).all()
+    with pytest.raises(ValueError, match="only once"):
+        team.set_malfunction(["agent_0", "agent_0"])
+
+
 def rollout(team, seed):
     rng = np.random.default_rng(seed)
     obs, _ = team.reset(seed=seed)

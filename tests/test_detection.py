@@ -312,7 +312,7 @@ def test_an_ant_script_with_detection_names_the_failed_leg(monkeypatch, tmp_path
     import torch
 
     ckpt = torch.load(tmp_path / "runs" / "d" / "checkpoint.pt", weights_only=True)
-    assert ckpt["loop"]["reacted"] and ckpt["loop"]["named"] == 1
+    assert ckpt["loop"]["named"] == [1]
     actions = ckpt["memory"]["actions"][1]  # agent_1's stored actions: zero only after the alarm
     after_alarm = alarms[0]["global_step"] - (ckpt["loop"]["global_step"] - len(actions))
     assert (actions[after_alarm:] == 0).all() and (actions[: 10 * 30] != 0).all()
@@ -362,3 +362,24 @@ def test_the_detection_probe_reads_real_checkpoints_and_refuses_others(monkeypat
         proc = subprocess.run([sys.executable, os.path.join(REPO, "tools", "detection_probe.py"), "policy", path],
                               cwd=tmp_path, capture_output=True, text=True, timeout=120)  # fmt: skip
         assert proc.returncode == 2 and proc.stderr.startswith("error:") and message in proc.stderr
+
+
+@pytest.mark.parametrize("script", ["iqf_mqf_ca.py", "maddpg.py"])
+def test_a_second_leg_fails_later_in_an_ant_run(tmp_path, script):
+    """agent_1 locks at episode 10, agent_3 at 12: test rows at both and at the end, both legs' angles held."""
+    import torch
+
+    extra = ["--n-action-samples", "64"] if script == "iqf_mqf_ca.py" else []
+    argv = [*ANT_TINY, *extra, "--malfunction-mode", "lock", "--later-malfunctions", "agent_3@12", "--run-name", "two"]
+    argv[argv.index("--checkpoint-every") + 1] = "14"
+    proc = subprocess.run([sys.executable, os.path.join(REPO, script), *argv], cwd=tmp_path, capture_output=True,
+                          text=True, timeout=600)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    rows = [json.loads(line) for line in (tmp_path / "runs" / "two" / "eval.jsonl").read_text().splitlines()]
+    assert [r["episode"] for r in rows if r["kind"] == "test"] == [10, 12, 16]
+    ckpt = torch.load(tmp_path / "runs" / "two" / "checkpoint.pt", weights_only=True)  # episode 14
+    assert ckpt["loop"]["named"] == [1, 3] and len(ckpt["lock_angles"]) == 4
+    bad = subprocess.run([sys.executable, os.path.join(REPO, script), *argv[:-1], "bad", "--later-malfunctions",
+                          "agent_1@12"], cwd=tmp_path, capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert bad.returncode == 2 and "an agent can malfunction only once" in bad.stderr
+    assert not (tmp_path / "runs" / "bad").exists()
