@@ -482,3 +482,19 @@ def test_report_skips_a_run_whose_log_has_duplicated_or_backward_rows(tmp_path):
     assert "gridworld__vdn__2: eval.jsonl has episode 10 after episode 200" in proc.stderr
     rows = read_csv(tmp_path / "out" / "runs.csv")
     assert [r["run_name"] for r in rows] == ["gridworld__vdn__1"]
+
+
+def test_with_two_failures_a_rescue_needs_both_agents():
+    def run(name, consumed, later=("blue@150",)):
+        rows = [grid_row("eval", 90, "before", [6.0] * 4), grid_row("eval", 200, "after", [1.0] * 4)]
+        after = grid_row("test", 200, "after", [1.0] * 4) | {"consumed": dict(zip(GRID, consumed, strict=True))}
+        config = {"agents": GRID, "malfunction_agent": "green", "later_malfunctions": list(later)}
+        summary = {"method": "CA-VDN", "env_id": "gridworld", "seed": 1, "before": rows[0], "after": after}
+        summary |= {"malfunction_episode": 100, "total_episodes": 200}
+        return report.Run(name, config | {"malfunction_episode": 100}, summary, rows)
+
+    both, green_only = run("a", [True, True, True, True]), run("b", [False, True, True, True])
+    assert both.failed_agents == ["green", "blue"] and run("c", [True] * 4, later=()).failed_agents == ["green"]
+    opts = {"final_k": 1, "fraction": 0.9, "optimum": 22.0, "drop_window": 50}
+    _, _, rows = report.rescue_table({("gridworld", "CA-VDN"): [both, green_only]}, opts)
+    assert rows[0][2] == 1  # rescued: 1 of 2 runs (the second left blue behind)

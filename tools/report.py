@@ -286,6 +286,12 @@ class Run:
     def malfunction_agent(self) -> str | None:
         return self.config.get("malfunction_agent")
 
+    @property
+    def failed_agents(self) -> list[str]:
+        """Every agent that fails in the run: the first, then those of --later-malfunctions (AGENT@EPISODE)."""
+        later = [item.partition("@")[0] for item in self.config.get("later_malfunctions") or []]
+        return [a for a in [self.malfunction_agent, *later] if a and a != "none"]
+
 
 def _num(x) -> float:
     return math.nan if x is None else float(x)
@@ -578,7 +584,7 @@ def rescue_table(groups: dict, opts: dict) -> tuple[str, list[str], list[list]]:
         if env != "gridworld":
             continue
         per_run = per_run_metrics(rs, opts)
-        rescued = sum(bool(r.summary["after"].get("consumed", {}).get(r.malfunction_agent)) for r in rs)
+        rescued = sum(all(r.summary["after"].get("consumed", {}).get(a) for a in r.failed_agents) for r in rs)
         optimal = sum(_num(r.summary["after"]["team_return"]) >= optimum - 1e-9 for r in rs)
         first = [p["first_rescue"] for p in per_run]
         share = [p["rescue_share"] for p in per_run]
@@ -592,7 +598,8 @@ def rescue_table(groups: dict, opts: dict) -> tuple[str, list[str], list[list]]:
         [
             "**The rescue (grid-world): how often, and how soon, the failed agent is brought to a resource.**",
             md_table(header, rows),
-            "Rescued: the failed agent consumed a resource in the run's final greedy test episode; optimum: the "
+            "Rescued: the failed agent (with several failures: every one) consumed a resource in the run's final "
+            "greedy test episode; optimum: the "
             "team return of that episode reached the post-malfunction optimum. Rates k/n with 95% Wilson "
             "intervals. First rescue: episodes from the malfunction to the first greedy eval in which the failed "
             "agent consumed a resource; runs that never did are censored (counted as later than every run that "
