@@ -83,9 +83,9 @@ class Args:
     """who tells the team: oracle (the schedule, the paper's assumption) or detection.py from what the team
     observes: behaviour (moves that do not do what they should) or return (a drop of the team return)"""
     detection_threshold: float = 10.0
-    """the behaviour detector's CUSUM threshold [chosen on seeds 101-105: docs/detection.md]"""
+    """the behaviour detector's CUSUM threshold [from healthy random play: docs/detection.md]"""
     return_threshold: float = 30.0
-    """the return detector's CUSUM threshold [chosen on seeds 101-105: docs/detection.md]"""
+    """the return detector's CUSUM threshold [not calibrated yet: docs/detection.md]"""
     total_episodes: int = 20000
     """total training episodes [inferred]"""
     eval_every: int = 50
