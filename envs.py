@@ -188,12 +188,7 @@ class GridWorld(ParallelEnv):
         up/down and left/right swap."""
         if mode not in GRID_MALFUNCTIONS:
             raise ValueError(f"unknown malfunction mode {mode!r}; choose one of {', '.join(GRID_MALFUNCTIONS)}")
-        agents = [agent] if isinstance(agent, str) else list(agent or [])
-        for a in agents:
-            if a not in self.possible_agents:
-                raise ValueError(f"unknown agent {a!r} (agents: {', '.join(self.possible_agents)})")
-        if len(set(agents)) != len(agents):
-            raise ValueError(f"an agent can malfunction only once, got {agents}")
+        agents = failed_agents(agent, self.possible_agents)
         self._failed = tuple(self.possible_agents.index(a) for a in agents)
         self.malfunction_mode = mode
 
@@ -416,6 +411,17 @@ def gridworld_parallel_env(**kwargs) -> GridWorld:
 gridworld_env = _aec(gridworld_parallel_env)
 # The PettingZoo module convention, matching metadata["name"]: gridworld_v0.parallel_env(), .env()
 gridworld_v0 = types.SimpleNamespace(parallel_env=gridworld_parallel_env, env=gridworld_env)
+
+
+def failed_agents(agent: str | Sequence[str] | None, known: Sequence[str]) -> list[str]:
+    """set_malfunction's argument as a list: one name, several (each failing once) or None for nobody."""
+    agents = [agent] if isinstance(agent, str) else list(agent or [])
+    for a in agents:
+        if a not in known:
+            raise ValueError(f"unknown agent {a!r} for the malfunction (agents: {', '.join(known)})")
+    if len(set(agents)) != len(agents):
+        raise ValueError(f"an agent can malfunction only once, got {agents}")
+    return agents
 
 
 def malfunction_schedule(agent: str, episode: int, later: Sequence[str], agents: Sequence[str],
@@ -739,12 +745,7 @@ class MaMuJoCoTeam:
                 need = "a factor in [0, 1]" if mode == "weak" else "a noise std > 0"
                 raise ValueError(f"malfunction mode {mode!r} needs {need}, got {strength!r}")
         self.malfunction_strength = strength if mode in DEFAULT_STRENGTH else None
-        agents = [agent] if isinstance(agent, str) else list(agent or [])
-        for a in agents:
-            if a not in self.agents:
-                raise ValueError(f"unknown agent {a!r} for the malfunction; agents are {', '.join(self.agents)}")
-        if len(set(agents)) != len(agents):
-            raise ValueError(f"a leg can fail only once, got {agents}")
+        agents = failed_agents(agent, self.agents)
         if mode not in MALFUNCTION_MODES:
             raise ValueError(f"unknown malfunction mode {mode!r}; choose one of {', '.join(MALFUNCTION_MODES)}")
         m = self.model
