@@ -498,3 +498,14 @@ def test_with_two_failures_a_rescue_needs_both_agents():
     opts = {"final_k": 1, "fraction": 0.9, "optimum": 22.0, "drop_window": 50}
     _, _, rows = report.rescue_table({("gridworld", "CA-VDN"): [both, green_only]}, opts)
     assert rows[0][2] == 1  # rescued: 1 of 2 runs (the second left blue behind)
+
+
+def test_after_two_failures_the_rescue_counts_from_the_last_one():
+    def row(episode, green, blue):
+        consumed = {"blue": blue, "red": True, "orange": True, "green": green}
+        return {"kind": "eval", "episode": episode, "phase": "after", "team_return": 1.0, "consumed": consumed}
+
+    rows = [row(110, True, True), row(160, True, False), row(180, True, True), row(200, False, True)]
+    m = report.recovery_metrics(rows, 100, agent=(["green", "blue"], 150))
+    assert m["first_rescue"] == 30.0 and m["rescue_share"] == pytest.approx(1 / 3)  # evals 160, 180, 200
+    assert report.recovery_metrics(rows, 100, agent="green")["first_rescue"] == 10.0

@@ -217,7 +217,9 @@ def recovery_metrics(
     Returns drop, final, episodes_to_target (NaN if target is None or never reached), auc_per_episode,
     and, with `agent` (the malfunctioning one, on logs with per-agent "consumed" flags), first_rescue
     (episodes from the malfunction to the first eval where it consumed a resource; NaN: never) and
-    rescue_share (the share of post-malfunction evals where it did). NaN where a phase has no rows.
+    rescue_share (the share of post-malfunction evals where it did). `agent` may instead be (failed agents,
+    episode of the last failure): then both count from the last failure and need every failed agent
+    rescued. NaN where a phase has no rows.
     """
     rows = sorted((r for r in rows if r.get("kind", "eval") == "eval"), key=lambda r: r["episode"])
     before = [r for r in rows if r.get("phase") == "before"]
@@ -241,10 +243,12 @@ def recovery_metrics(
     span = ep[-1] - ep[0]
     out["auc_per_episode"] = float(ret[0] if span == 0 else np.sum(np.diff(ep) * (ret[1:] + ret[:-1]) / 2) / span)
     if agent is not None and all(isinstance(r.get("consumed"), dict) for r in after):
-        rescued = np.array([bool(r["consumed"].get(agent)) for r in after])
-        out["rescue_share"] = float(rescued.mean())
+        agents, since = ([agent], malfunction_episode) if isinstance(agent, str) else agent
+        late = np.array([r["episode"] > since for r in after])  # several failures: after the last one
+        rescued = np.array([all(r["consumed"].get(a) for a in agents) for r in after])[late]
+        out["rescue_share"] = float(rescued.mean()) if rescued.size else math.nan
         if rescued.any():
-            out["first_rescue"] = float(ep[np.argmax(rescued)] - malfunction_episode)
+            out["first_rescue"] = float(ep[late][np.argmax(rescued)] - since)
     return out
 
 
@@ -285,6 +289,12 @@ class Run:
     @property
     def malfunction_agent(self) -> str | None:
         return self.config.get("malfunction_agent")
+
+    @property
+    def rescue_target(self):
+        """recovery_metrics' `agent`: the failed agent, or (all failed agents, the last failure's episode)."""
+        later = self.config.get("later_malfunctions") or []
+        return (self.failed_agents, int(later[-1].partition("@")[2])) if later else self.malfunction_agent
 
     @property
     def failed_agents(self) -> list[str]:
@@ -531,7 +541,7 @@ def target_of(env_id: str, args_target: float, fraction: float) -> float | None:
 
 def per_run_metrics(rs: list[Run], opts: dict) -> list[dict]:
     return [recovery_metrics(r.evals, r.budget[1], opts["final_k"], target_of(r.env_id, opts["optimum"],
-            opts["fraction"]), opts["drop_window"], r.malfunction_agent) for r in rs]  # fmt: skip
+            opts["fraction"]), opts["drop_window"], r.rescue_target) for r in rs]  # fmt: skip
 
 
 def recovery_table(groups: dict, opts: dict) -> tuple[str, list[str], list[list]]:
@@ -601,9 +611,10 @@ def rescue_table(groups: dict, opts: dict) -> tuple[str, list[str], list[list]]:
             "Rescued: the failed agent (with several failures: every one) consumed a resource in the run's final "
             "greedy test episode; optimum: the "
             "team return of that episode reached the post-malfunction optimum. Rates k/n with 95% Wilson "
-            "intervals. First rescue: episodes from the malfunction to the first greedy eval in which the failed "
-            "agent consumed a resource; runs that never did are censored (counted as later than every run that "
-            "did). Share: the fraction of a run's post-malfunction evals with the rescue, mean over runs with a "
+            "intervals. First rescue: episodes from the malfunction (with several: the last) to the first greedy "
+            "eval in which the failed agent (every one) consumed a resource; runs that never did are censored "
+            "(counted as later than every run that did). Share: the fraction of a run's evals after that "
+            "malfunction with the rescue, mean over runs with a "
             f"95% percentile-bootstrap CI over runs. {protocol_text({k: v for k, v in groups.items() if k[0] == 'gridworld'})}",
         ]
     )
