@@ -95,9 +95,10 @@ class MoveDetector:
         return max((i for i in range(self.n_agents) if i not in self.ignored), key=lambda i: self.stat[i])
 
     def forget(self, agent: int) -> None:
-        """Stop watching ``agent`` (the team has named it) and wait for the next agent to cross h."""
+        """Stop watching ``agent`` (the team has named it) and restart every statistic: what the others
+        accumulated while the named agent went where its actions did not say is no evidence against them."""
         self.ignored.append(agent)
-        self.stat[agent], self.crossed_at, self.crossed_by = 0.0, None, None
+        self.stat, self.crossed_at, self.crossed_by = [0.0] * self.n_agents, None, None
 
     def state_dict(self) -> dict:
         return {"stat": list(self.stat), "attempts": list(self.attempts), "failures": list(self.failures),

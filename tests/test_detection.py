@@ -383,3 +383,13 @@ def test_a_second_leg_fails_later_in_an_ant_run(tmp_path, script):
                           "agent_1@12"], cwd=tmp_path, capture_output=True, text=True, timeout=300)  # fmt: skip
     assert bad.returncode == 2 and "an agent can malfunction only once" in bad.stderr
     assert not (tmp_path / "runs" / "bad").exists()
+
+
+def test_rearming_restarts_every_statistic():
+    """Seen in a run: a reversed green pushed orange's statistic up too before green was named; without the
+    restart orange was named one episode later, a false alarm (det__vdn_ca-reversed__6)."""
+    d = detection.Detector("behaviour", list(envs.AGENTS), 4, 4, threshold=10.0, return_threshold=30.0)
+    d.moves.stat, d.moves.crossed_at, d.moves.crossed_by = [0.0, 0.0, 44.4, 54.7], 100, 3
+    assert d.episode_end(0.0, 5001, 100)["agent"] == "green"
+    d.rearm()
+    assert d.moves.stat == [0.0] * 4 and d.moves.ignored == [3] and d.episode_end(0.0, 5002, 125) is None
