@@ -29,8 +29,9 @@ Two signals:
   share, e.g. the policy's drift, is no failure), and a CUSUM S_i <- max(0, S_i + z_i - median - k) names
   the first agent to cross h.
 * team return (``ReturnDetector``): a one-sided CUSUM of the episodic team return's standardized drop
-  below its running mean and deviation (exponential averages), S <- max(0, S + (mean - R) / sd - k). It
-  times a drop; the agent it names is the one with the largest behavioural S_i.
+  below its running mean, in units of its running mean absolute deviation (exponential averages) and capped
+  at 3, S <- max(0, S + min((mean - R) / spread, 3) - k). It times a drop; the agent it names is the one
+  with the largest behavioural S_i.
 """
 
 from __future__ import annotations
@@ -178,26 +179,31 @@ class DynamicsDetector:
 
 
 class ReturnDetector:
-    """A one-sided CUSUM of the episodic team return's drop below its running (exponential) mean."""
+    """A one-sided CUSUM of the episodic team return's drop below its running (exponential) mean, in units of
+    its running mean absolute deviation. Robust on purpose: a trained team's training return is mostly its
+    optimum with rare very bad (exploring) episodes, which inflate a variance, so a real drop of a few points
+    would hide inside it, and the standardized drop is capped, so that one bad episode is no proof
+    [calibrated on the grid-world's seeds 101-105: docs/detection.md]."""
 
-    def __init__(self, threshold: float, slack: float = 0.5, rate: float = 0.01, warmup: int = 200):
-        self.threshold, self.slack, self.rate, self.warmup = threshold, slack, rate, warmup
-        self.n, self.mean, self.var, self.stat = 0, 0.0, 0.0, 0.0
+    def __init__(self, threshold: float, slack: float = 0.5, rate: float = 0.01, warmup: int = 200, cap: float = 3.0):
+        self.threshold, self.slack, self.rate, self.warmup, self.cap = threshold, slack, rate, warmup, cap
+        self.n, self.mean, self.mad, self.stat = 0, 0.0, 0.0, 0.0
 
     def update(self, value: float) -> None:
         if self.n >= self.warmup:  # judge against the past, then learn from it
-            self.stat = max(0.0, self.stat + (self.mean - value) / math.sqrt(self.var + 1e-6) - self.slack)
-        rate = max(self.rate, 1.0 / (self.n + 1))  # the plain mean and variance during the warm-up
+            spread = self.mad * math.sqrt(math.pi / 2)  # = the standard deviation for normal returns
+            self.stat = max(0.0, self.stat + min((self.mean - value) / (spread + 1e-3), self.cap) - self.slack)
         delta = value - self.mean
-        self.mean += rate * delta
-        self.var = (1 - rate) * (self.var + rate * delta * delta)
+        if self.n:  # the plain means during the warm-up, then exponential ones
+            self.mad += max(self.rate, 1.0 / self.n) * (abs(delta) - self.mad)
+        self.mean += max(self.rate, 1.0 / (self.n + 1)) * delta
         self.n += 1
 
     def state_dict(self) -> dict:
-        return {"n": self.n, "mean": self.mean, "var": self.var, "stat": self.stat}
+        return {"n": self.n, "mean": self.mean, "mad": self.mad, "stat": self.stat}
 
     def load_state_dict(self, state: dict) -> None:
-        self.n, self.mean, self.var, self.stat = state["n"], state["mean"], state["var"], state["stat"]
+        self.n, self.mean, self.mad, self.stat = state["n"], state["mean"], state["mad"], state["stat"]
 
 
 class Detector:

@@ -84,8 +84,8 @@ class Args:
     observes: behaviour (moves that do not do what they should) or return (a drop of the team return)"""
     detection_threshold: float = 10.0
     """the behaviour detector's CUSUM threshold [from healthy random play: docs/detection.md]"""
-    return_threshold: float = 30.0
-    """the return detector's CUSUM threshold [not calibrated yet: docs/detection.md]"""
+    return_threshold: float = 20.0
+    """the return detector's CUSUM threshold [chosen on CA-VDN seeds 101-105: docs/detection.md]"""
     total_episodes: int = 20000
     """total training episodes [inferred]"""
     eval_every: int = 50

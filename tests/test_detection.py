@@ -68,11 +68,33 @@ def test_a_contested_cell_explains_the_failure():
 
 def test_return_cusum_by_hand():
     r = detection.ReturnDetector(threshold=5.0, slack=0.5, rate=0.5, warmup=2)
-    r.update(10.0)  # warm-up: mean 10, var 0
-    r.update(12.0)  # warm-up: rate 1/2, mean 11, var (1/2)(0 + 1/2 * 4) = 1
-    assert (r.mean, r.var, r.stat) == (11.0, 1.0, 0.0)
-    r.update(8.0)  # judged first: (11 - 8) / 1 - 0.5 = 2.5
-    assert r.stat == pytest.approx(2.5, rel=1e-5)
+    r.update(10.0)  # warm-up: mean 10, no deviation yet
+    r.update(12.0)  # warm-up: mean (10 + 12) / 2 = 11, mean absolute deviation |12 - 10| = 2
+    assert (r.mean, r.mad, r.stat) == (11.0, 2.0, 0.0)
+    r.update(8.0)  # judged first, in units of 2 sqrt(pi / 2) = 2.5066: (11 - 8) / 2.5066 - 0.5 = 0.6968
+    assert r.stat == pytest.approx(3 / (2 * math.sqrt(math.pi / 2) + 1e-3) - 0.5, rel=1e-9)
+    assert (r.mean, r.mad) == (9.5, 2.5)  # rate 1/2 now: 11 - 3/2, 2 + (3 - 2)/2
+    before = r.stat
+    r.update(-100.0)  # a catastrophic episode counts as 3 spreads, no more: one bad episode is no proof
+    assert r.stat == pytest.approx(before + 3.0 - 0.5, rel=1e-12)
+
+
+def test_the_return_detector_sees_a_small_drop_despite_rare_very_bad_episodes():
+    """A trained team's training return: mostly its optimum 24, a rare exploring episode at -30. A lasting drop
+    to 17 is found within 30 episodes, and 5000 healthy episodes raise no alarm at the grid default h = 20."""
+    rng = np.random.default_rng(0)
+    healthy = np.where(rng.random(5000) < 0.02, -30.0, 24.0)
+    r = detection.ReturnDetector(threshold=20.0)
+    peak = 0.0
+    for value in healthy:
+        r.update(value)
+        peak = max(peak, r.stat)
+    assert peak < 10.0
+    for _ in range(30):
+        r.update(17.0)
+        if r.stat > r.threshold:
+            break
+    assert r.stat > r.threshold
 
 
 def test_the_detector_state_survives_a_checkpoint():
@@ -393,3 +415,52 @@ def test_rearming_restarts_every_statistic():
     assert d.episode_end(0.0, 5001, 100)["agent"] == "green"
     d.rearm()
     assert d.moves.stat == [0.0] * 4 and d.moves.ignored == [3] and d.episode_end(0.0, 5002, 125) is None
+
+
+def test_return_calibration_replays_the_detector_for_every_threshold(tmp_path):
+    """tools/return_calibration.py on hand-made returns: a flat 24 then 10 from episode 301 crosses h = 10
+    after 5 episodes (2.5 per capped episode: 12.5 > 10) and h = 20 after 9; ten episodes at 10 in the healthy
+    phase (episodes 251-260) are a false alarm at h = 10 (episode 255) and set the peak the rule works from."""
+    sys.path.insert(0, os.path.join(REPO, "tools"))
+    import return_calibration
+
+    flat, dip = [24.0] * 300 + [10.0] * 50, [24.0] * 250 + [10.0] * 10 + [24.0] * 40 + [10.0] * 50
+    (tmp_path / "flat.txt").write_text("\n".join(map(str, flat)))
+    (tmp_path / "dip.txt").write_text("\n".join(map(str, dip)))
+    rows, worst, chosen = return_calibration.calibrate({"flat": flat}, 300, [10, 20], margin=2.0)
+    assert rows == [["flat", 300, 0.0, 1, 5, 9]] and worst == 0.0 and chosen == 10
+    rows, worst, chosen = return_calibration.calibrate({"dip": dip}, 300, [10, 20, 30, 60], margin=2.0)
+    assert rows[0][2] == pytest.approx(25.0) and rows[0][3] == 260 and rows[0][4] == "false alarm at 255"
+    assert rows[0][6] != math.inf and chosen == 60
+    out = tmp_path / "table.md"
+    code = return_calibration.main([str(tmp_path / "flat.txt"), "--failure-episode", "300", "--out", str(out)])
+    assert code == 0 and "| flat | 300 | 0.0 | 1 | 5 | 7 | 9 | 13 | 21 |" in out.read_text()
+    assert return_calibration.main([str(tmp_path / "flat.txt"), "--failure-episode", "400"]) == 2
+
+
+def test_detection_report_reads_delays_and_false_alarms(tmp_path):
+    """tools/detection_report.py on hand-made run folders: a behaviour alarm's delay in steps is to the step
+    its statistic crossed, a return alarm's to the alarm episode's last step; an alarm before the failure is
+    false and ends the healthy phase."""
+    sys.path.insert(0, REPO)
+    from tools import detection_report
+
+    def folder(name, detection_mode, alarm):
+        d = tmp_path / name
+        d.mkdir()
+        config = {"seed": 1, "malfunction_mode": "immobile", "detection": detection_mode, "malfunction_agent": "green"}
+        (d / "config.json").write_text(json.dumps(config))
+        (d / "summary.json").write_text("{}")
+        rows = [{"kind": "eval", "episode": 50}, {"kind": "test", "episode": 100, "global_step": 1000}, alarm]
+        (d / "eval.jsonl").write_text("\n".join(json.dumps(r) for r in rows))
+        return detection_report.read_run(str(d))
+
+    late = {"kind": "alarm", "phase": "after", "episode": 102, "global_step": 1030, "agent": "green"}
+    behaviour = folder("b", "behaviour", late | {"crossed_at_step": 1004})
+    returns = folder("r", "return", late | {"crossed_at_step": 1004})
+    false = folder("f", "return", late | {"phase": "before", "episode": 60, "agent": "blue"})
+    assert (behaviour["delay_episodes"], behaviour["delay_steps"]) == (2, 4)
+    assert (returns["delay_episodes"], returns["delay_steps"]) == (2, 30)
+    assert false["false_alarm"] and false["healthy_episodes"] == 60
+    (summary,) = [s for s in detection_report.summarize([returns, false]) if s["detection"] == "return"]
+    assert (summary["named_right"], summary["false_alarms"], summary["healthy_episodes"]) == (1, 1, 160)

@@ -4,7 +4,8 @@
 
 For every run with a config.json whose "detection" is not "oracle": the scheduled failure (episode and env
 step: the "test" row written right before it), the alarm row ("kind": "alarm"), the delay in episodes and
-env steps (to the step at which the behaviour statistic crossed its threshold), whether the alarm named the
+env steps (behaviour: to the step its statistic crossed the threshold; return: to the alarm episode's last
+step), whether the alarm named the
 failed agent, and whether it came before the failure (a false alarm). Writes detection.md / detection.csv (per
 run, then per malfunction mode: the share named right with a Wilson interval, the delays' median and IQR,
 false alarms per 1000 healthy episodes) and fig_detection.png (alarm against failure episode, per seed).
@@ -39,7 +40,8 @@ def read_run(run_dir: str) -> dict | None:
         return row | {"alarm_episode": None, "named": None, "false_alarm": False, "delay_episodes": None}
     row |= {"alarm_episode": alarm["episode"], "named": alarm["agent"], "false_alarm": alarm["phase"] == "before"}
     row |= {"delay_episodes": alarm["episode"] - failure["episode"]}
-    crossed = alarm.get("crossed_at_step")
+    # behaviour: the env step its statistic crossed the threshold; return: the alarm episode's last step
+    crossed = alarm.get("crossed_at_step") if config["detection"] == "behaviour" else alarm["global_step"]
     return row | {"delay_steps": None if crossed is None else crossed - row["failure_step"]}
 
 

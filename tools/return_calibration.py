@@ -1,0 +1,92 @@
+"""Choose the return detector's threshold offline, from the per-episode training team returns of runs.
+
+    python tools/return_calibration.py results/detection_return/calibration/*.txt --failure-episode 5000 \\
+        --out results/detection_return/calibration.md
+
+Each file holds one run's training team returns, one per line in episode order, from a run in which the
+team was never told of the failure and never raised an alarm (`--detection return --return-threshold 1e9`;
+docs/detection.md says how the returns were written). Until its first alarm a run with threshold h trains
+exactly as that run did, so replaying detection.ReturnDetector over its returns gives, for every h at once,
+where the run with h would raise its first alarm: before the failure (a false alarm) or that many episodes
+after it. The rule printed with the table: the smallest candidate at least --margin times the largest
+statistic any healthy phase reached.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+import detection  # noqa: E402
+
+
+def statistic(returns: list[float]) -> list[float]:
+    """The ReturnDetector's CUSUM after each episode (its threshold plays no part in the statistic)."""
+    detector, out = detection.ReturnDetector(math.inf), []
+    for value in returns:
+        detector.update(value)
+        out.append(detector.stat)
+    return out
+
+
+def first_crossing(stat: list[float], threshold: float, start: int) -> float:
+    """Episodes after ``start`` until the statistic first exceeds the threshold (1: the first episode after;
+    inf: never)."""
+    return next((i - start + 1 for i in range(start, len(stat)) if stat[i] > threshold), math.inf)
+
+
+def calibrate(runs: dict[str, list[float]], failure: int, candidates: list[float], margin: float):
+    """Per run: the healthy peak and the delays; then the threshold the rule chooses (None: no candidate fits)."""
+    rows = []
+    for name, returns in runs.items():
+        stat = statistic(returns)
+        peak = max(stat[:failure])
+        false = [first_crossing(stat, h, 0) for h in candidates]  # an alarm before the failure is a false one
+        rows.append([name, failure, round(peak, 2), stat.index(peak) + 1] + [f"false alarm at {f}" if f <= failure
+                    else first_crossing(stat, h, failure) for f, h in zip(false, candidates, strict=True)])  # fmt: skip
+    worst = max(r[2] for r in rows)
+    chosen = next((h for h in sorted(candidates) if h >= margin * worst), None)
+    return rows, worst, chosen
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("files", nargs="+", help="one run's training team returns per file, one per line")
+    parser.add_argument("--failure-episode", type=int, default=5000, help="episodes before the failure")
+    parser.add_argument("--candidates", type=float, nargs="+", default=[10, 15, 20, 30, 50])
+    parser.add_argument("--margin", type=float, default=2.0, help="the chosen threshold is >= margin x peak")
+    parser.add_argument("--out", help="also write the table (markdown) here")
+    args = parser.parse_args(argv)
+    try:
+        runs = {
+            os.path.basename(f).removesuffix(".txt"): [float(x) for x in open(f).read().split()] for f in args.files
+        }
+    except (OSError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    short = [n for n, r in runs.items() if len(r) <= args.failure_episode]
+    if short or args.failure_episode < 1:
+        print(
+            f"error: runs without episodes after the failure episode {args.failure_episode}: {short}", file=sys.stderr
+        )
+        return 2
+    rows, worst, chosen = calibrate(runs, args.failure_episode, args.candidates, args.margin)
+    head = ["run", "healthy episodes", "peak statistic", "at episode"]
+    head += [f"h={h:g}: episodes after the failure to the alarm" for h in args.candidates]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join("never" if v == math.inf else str(v) for v in r) + " |" for r in rows]
+    lines += ["", f"Largest healthy statistic {worst:.2f}; the smallest candidate >= {args.margin:g} x that: "
+              + ("none" if chosen is None else f"h = {chosen:g}") + "."]  # fmt: skip
+    print("\n".join(lines))
+    if args.out:
+        with open(args.out, "w") as f:
+            f.write("\n".join(lines) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
