@@ -145,9 +145,10 @@ class Args:
     """the Huber loss's delta: quadratic for |TD error| <= delta, linear beyond"""
     max_grad_norm: float | None = None
     """clip each update's gradient to this global norm (None: no clipping, as in the paper and the authors' code)"""
-    target_value: Literal["max", "double", "top-mean"] = "max"
-    """the next state's value: max of the target net over the sampled actions (the paper); double: the target
-    net's value at the online net's best sample; top-mean: the mean of the target's top --top-fraction"""
+    target_value: Literal["max", "double", "top-mean"] = "top-mean"
+    """the next state's value: top-mean: the mean of the target net's top --top-fraction of the sampled actions'
+    values (the authors' quantile option; with max, Q ran away after the failure: docs/continuous.md); max: their
+    maximum (the paper's text); double: the target net's value at the online net's best sample"""
     top_fraction: float = 0.01
     """with --target-value top-mean: the share of sampled actions averaged (the authors' quantile: 1%)"""
     replay_action: Literal["chosen", "executed"] = "chosen"

@@ -322,7 +322,7 @@ def test_ca_mqf_smoke_run_writes_the_logging_contract(ca_run):
 @pytest.mark.parametrize(
     "algo,method,options",
     [
-        ("iqf", "IQF", ["--basis", "fourier", "--target-value", "top-mean", "--td-loss", "huber"]),
+        ("iqf", "IQF", ["--basis", "fourier", "--target-value", "max", "--td-loss", "huber"]),
         ("mqf", "MQF", ["--basis", "legendre", "--tau-per", "env-step"]),
         ("mqf", "MQF", ["--bf16", "--tau-per", "update", "--target-value", "double", "--max-grad-norm", "1"]),
     ],
@@ -397,7 +397,8 @@ def test_branching_mqf_and_ca_mqf_from_one_checkpoint_equals_the_full_runs(ca_ru
 
 def test_a_branch_may_change_the_stabilisers_after_the_malfunction(tmp_path):
     """--max-grad-norm / --target-value act from the branch point on: the same healthy rows, another after-phase."""
-    run(tmp_path, "--algo", "mqf", "--run-name", "mqf", "--malfunction-checkpoint", *TINY, "--train-frequency", "1")
+    source = [*TINY, "--train-frequency", "1", "--target-value", "max"]
+    run(tmp_path, "--algo", "mqf", "--run-name", "mqf", "--malfunction-checkpoint", *source)
     branch = ["--branch-from", "runs/mqf/malfunction.pt", *TINY, "--train-frequency", "1"]
     run(tmp_path, "--algo", "mqf", "--run-name", "top", *branch, "--target-value", "top-mean", "--max-grad-norm", "0.1")
     full, top = read_rows(tmp_path / "runs" / "mqf"), read_rows(tmp_path / "runs" / "top")
