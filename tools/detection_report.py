@@ -1,6 +1,7 @@
 """Detection quality from run folders trained with --detection: delay, the agent named, false alarms.
 
     python tools/detection_report.py --runs-dir results/detection/runs --out-dir results/detection
+    python tools/detection_report.py --runs-dir results/detection/runs results/detection_return/runs --out-dir results/detection_overview
 
 For every run with a config.json whose "detection" is not "oracle": the scheduled failure (episode and env
 step: the "test" row written right before it), the alarm row ("kind": "alarm"), the delay in episodes and
@@ -74,14 +75,15 @@ def table(rows: list[dict]) -> str:
 
 if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--runs-dir", default="runs")
+    p.add_argument("--runs-dir", nargs="+", default=["runs"], help="folders of run folders (several: pooled)")
     p.add_argument("--out-dir", required=True)
     cli = p.parse_args()
-    if not os.path.isdir(cli.runs_dir):
-        print(f"error: no run folder {cli.runs_dir}", file=sys.stderr)
+    missing = [d for d in cli.runs_dir if not os.path.isdir(d)]
+    if missing:
+        print(f"error: no run folder {', '.join(missing)}", file=sys.stderr)
         sys.exit(2)
-    runs = [r for d in sorted(os.listdir(cli.runs_dir)) if os.path.exists(os.path.join(cli.runs_dir, d, "config.json"))
-            and (r := read_run(os.path.join(cli.runs_dir, d))) is not None]  # fmt: skip
+    runs = [r for top in cli.runs_dir for d in sorted(os.listdir(top)) if os.path.exists(os.path.join(top, d, "config.json"))
+            and (r := read_run(os.path.join(top, d))) is not None]  # fmt: skip
     if not runs:
         print(f"error: no finished run with --detection in {cli.runs_dir}", file=sys.stderr)
         sys.exit(2)
