@@ -76,3 +76,32 @@ def test_mixed_protocols_are_refused(tmp_path):
     fake_run(runs, "b", "VDN", 2, 1e-3, 150, malfunction_mode="random")
     proc = run_tool(runs, tmp_path / "out")
     assert proc.returncode == 2 and proc.stderr.startswith("error: b has another protocol than a")
+
+
+def test_runs_from_before_the_malfunction_options_pool_with_their_defaults(tmp_path):
+    """A config.json written before --malfunction-mode / --detection existed is the immobile oracle protocol."""
+    runs = tmp_path / "runs"
+    fake_run(runs, "a", "VDN", 1, 1e-4, 150, malfunction_mode="immobile", detection="oracle")
+    fake_run(runs, "b", "VDN", 2, 1e-4, 150)
+    proc = run_tool(runs, tmp_path / "out")
+    assert proc.returncode == 0, proc.stderr
+    (row,) = csv_rows(tmp_path / "out" / "sensitivity.csv")
+    assert (row["method"], row["n"], row["rescued"]) == ("VDN", "2", "2")
+
+
+def test_a_vdn_that_lost_the_optimum_before_the_malfunction_is_not_the_papers_collapse(tmp_path):
+    """The paper's picture needs VDN healthy at the malfunction and below 0 at the end: runs whose before-test
+    is already below 0 (lost the optimum before any malfunction) collapse, but not as the paper's VDN did."""
+    runs = tmp_path / "runs"
+    for seed in range(1, 4):
+        fake_run(runs, f"v_{seed}", "VDN", seed, 1e-3, None, -40.0)
+        fake_run(runs, f"c_{seed}", "CA-VDN", seed, 1e-3, 120)
+    for d in runs.glob("v_*"):  # before-test below 0 too
+        summary = json.loads((d / "summary.json").read_text())
+        summary["before"]["team_return"] = -60.0
+        (d / "summary.json").write_text(json.dumps(summary))
+    proc = run_tool(runs, tmp_path / "out")
+    assert proc.returncode == 0, proc.stderr
+    (versus,) = csv_rows(tmp_path / "out" / "versus.csv")
+    assert versus["vdn_collapses"] == "False" and versus["paper_picture"] == "False"
+    assert "| lr 0.001, squared, push 1 | VDN | 3 | 0/3 " in (tmp_path / "out" / "sensitivity.md").read_text()

@@ -13,8 +13,9 @@ groups them into cells by (learning rate, TD loss, push reward) and method (IDQN
   versus.md/.csv        per cell, CA-VDN against VDN: both rescue counts, Fisher's exact p, the medians of
                         the first rescue and a Mann-Whitney p on it (never = later than every run that did);
   fig_sensitivity.png   a heat-map of the rescue rate, cells by method, annotated k/n and median.
-A cell reproduces the paper's qualitative picture when VDN collapses in most of its runs and CA-VDN
-rescues in most of its runs; the tables say which cells (if any) do. Runs with other budgets or
+A cell reproduces the paper's qualitative picture when most VDN runs collapse after the malfunction (their
+before-test team return >= 0, the final one < 0; a run already below 0 before it lost the optimum before
+any malfunction, which is another failure) and most CA-VDN runs rescue; the tables say which cells (if any) do. Runs with other budgets or
 malfunction settings than the first run read are refused (select the study's runs with --include).
 """
 
@@ -48,6 +49,7 @@ class Args:
 METHODS = ("IDQN", "VDN", "CA-VDN")
 DEFAULTS = {"learning_rate": 1e-4, "td_loss": "squared", "push_reward": 1.0}  # what older config.json lacks
 SAME = ("total_episodes", "malfunction_episode", "malfunction_agent", "malfunction_mode", "detection")
+OLDER = {"malfunction_mode": "immobile", "detection": "oracle"}  # config.json written before these options
 
 
 def cell_of(config: dict) -> tuple[float, str, float]:
@@ -91,10 +93,11 @@ def study(runs) -> dict:
     grid = [r for r in runs if r.env_id == "gridworld" and r.method in METHODS]
     if not grid:
         raise ValueError("no complete grid-world runs (IDQN, VDN, CA-VDN) to compare")
-    reference = {k: grid[0].config.get(k) for k in SAME}
+    protocol = lambda run, key: run.config.get(key, OLDER.get(key))  # noqa: E731
+    reference = {k: protocol(grid[0], k) for k in SAME}
     cells: dict = {}
     for r in grid:
-        differs = [f"{k}={r.config.get(k)} (not {v})" for k, v in reference.items() if r.config.get(k) != v]
+        differs = [f"{k}={protocol(r, k)} (not {v})" for k, v in reference.items() if protocol(r, k) != v]
         if differs:
             raise ValueError(f"{r.name} has another protocol than {grid[0].name}: {', '.join(differs)}")
         outcome = run_outcome(r.summary, r.rows, r.malfunction_agent, r.config["malfunction_episode"])
@@ -109,7 +112,7 @@ def cell_name(cell) -> str:
 
 def tables(cells: dict):
     header = ["Cell", "Method", "n", "Rescued at the end", "Collapsed at the end (return < 0)",
-              "Before-test team return: mean", "Episodes to the first rescue: median [IQR]", "Share of evals rescued"]  # fmt: skip
+              "Below 0 already before the malfunction", "Before-test team return: mean", "Episodes to the first rescue: median [IQR]", "Share of evals rescued"]  # fmt: skip
     rows, csv_rows = [], []
     for cell, methods in cells.items():
         for m in METHODS:
@@ -119,7 +122,8 @@ def tables(cells: dict):
             n, k, c = len(out), sum(o["rescued"] for o in out), sum(o["collapsed"] for o in out)
             first = np.array([o["first_rescue"] for o in out])
             share, before = np.mean([o["rescue_share"] for o in out]), np.mean([o["before"] for o in out])
-            rows.append([cell_name(cell), m, n, rate_text(k, n), rate_text(c, n), f"{before:.1f}",
+            early = sum(o["before"] < 0 for o in out)
+            rows.append([cell_name(cell), m, n, rate_text(k, n), rate_text(c, n), f"{early}/{n}", f"{before:.1f}",
                          first_rescue_text(first), f"{share:.2f}"])  # fmt: skip
             q1, med, q3 = censored_quantiles(first)
             csv_rows.append([*cell, m, n, k, *wilson(k, n), c, *wilson(c, n), before, med, q1, q3,
@@ -128,7 +132,7 @@ def tables(cells: dict):
             "collapsed", "collapsed_lo", "collapsed_hi", "before_mean", "first_rescue_median", "first_rescue_q1",
             "first_rescue_q3", "never_rescued", "rescue_share"]  # fmt: skip
     vs_header = ["Cell", "Rescued CA-VDN / VDN", "Fisher p", "First rescue median CA-VDN / VDN", "Mann-Whitney p",
-                 "VDN collapses (most runs)", "Paper's picture (VDN collapses, CA-VDN rescues)"]  # fmt: skip
+                 "VDN collapses after a healthy start (most runs)", "Paper's picture (VDN collapses, CA-VDN rescues)"]  # fmt: skip
     vs_rows, vs_csv = [], []
     for cell, methods in cells.items():
         if not {"VDN", "CA-VDN"} <= set(methods):
@@ -138,7 +142,7 @@ def tables(cells: dict):
         fisher = float(stats.fisher_exact([[k_ca, len(ca) - k_ca], [k_vdn, len(vdn) - k_vdn]]).pvalue)
         t_ca, t_vdn = [o["first_rescue"] for o in ca], [o["first_rescue"] for o in vdn]
         p_mw = mann_whitney(t_ca, t_vdn)
-        collapses = sum(o["collapsed"] for o in vdn) > len(vdn) / 2
+        collapses = sum(o["collapsed"] and o["before"] >= 0 for o in vdn) > len(vdn) / 2
         picture = collapses and k_ca > len(ca) / 2
         med = lambda t: censored_quantiles(np.array(t))[1]  # noqa: E731
         show = lambda x: "never" if not math.isfinite(x) else f"{x:.0f}"  # noqa: E731
