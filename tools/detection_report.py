@@ -85,7 +85,7 @@ if __name__ == "__main__":
     runs = [r for top in cli.runs_dir for d in sorted(os.listdir(top)) if os.path.exists(os.path.join(top, d, "config.json"))
             and (r := read_run(os.path.join(top, d))) is not None]  # fmt: skip
     if not runs:
-        print(f"error: no finished run with --detection in {cli.runs_dir}", file=sys.stderr)
+        print(f"error: no finished run with --detection in {', '.join(cli.runs_dir)}", file=sys.stderr)
         sys.exit(2)
     runs.sort(key=lambda r: (r["mode"], r["detection"], r["seed"]))
     summary = summarize(runs)

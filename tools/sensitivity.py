@@ -15,8 +15,9 @@ groups them into cells by (learning rate, TD loss, push reward) and method (IDQN
   fig_sensitivity.png   a heat-map of the rescue rate, cells by method, annotated k/n and median.
 A cell reproduces the paper's qualitative picture when most VDN runs collapse after the malfunction (their
 before-test team return >= 0, the final one < 0; a run already below 0 before it lost the optimum before
-any malfunction, which is another failure) and most CA-VDN runs rescue; the tables say which cells (if any) do. Runs with other budgets or
-malfunction settings than the first run read are refused (select the study's runs with --include).
+any malfunction, which is another failure) and most CA-VDN runs rescue; the tables say which cells (if
+any) do. Runs with other budgets or malfunction settings than the first run read are refused (select the
+study's runs with --include).
 """
 
 from __future__ import annotations
@@ -126,10 +127,10 @@ def tables(cells: dict):
             rows.append([cell_name(cell), m, n, rate_text(k, n), rate_text(c, n), f"{early}/{n}", f"{before:.1f}",
                          first_rescue_text(first), f"{share:.2f}"])  # fmt: skip
             q1, med, q3 = censored_quantiles(first)
-            csv_rows.append([*cell, m, n, k, *wilson(k, n), c, *wilson(c, n), before, med, q1, q3,
+            csv_rows.append([*cell, m, n, k, *wilson(k, n), c, *wilson(c, n), early, before, med, q1, q3,
                              int(np.sum(~np.isfinite(first))), share])  # fmt: skip
     cols = ["learning_rate", "td_loss", "push_reward", "method", "n", "rescued", "rescued_lo", "rescued_hi",
-            "collapsed", "collapsed_lo", "collapsed_hi", "before_mean", "first_rescue_median", "first_rescue_q1",
+            "collapsed", "collapsed_lo", "collapsed_hi", "below_zero_before", "before_mean", "first_rescue_median", "first_rescue_q1",
             "first_rescue_q3", "never_rescued", "rescue_share"]  # fmt: skip
     vs_header = ["Cell", "Rescued CA-VDN / VDN", "Fisher p", "First rescue median CA-VDN / VDN", "Mann-Whitney p",
                  "VDN collapses after a healthy start (most runs)", "Paper's picture (VDN collapses, CA-VDN rescues)"]  # fmt: skip
