@@ -438,6 +438,27 @@ def test_return_calibration_replays_the_detector_for_every_threshold(tmp_path):
     assert return_calibration.main([str(tmp_path / "flat.txt"), "--failure-episode", "400"]) == 2
 
 
+def test_return_calibration_reads_a_run_folder_once_per_episode(tmp_path, capsys):
+    """A run folder stands in for a returns file: its charts/episodic_return in step order, the episodes a
+    resumed run logs again counted once; a folder without that tag is a one-line error."""
+    sys.path.insert(0, os.path.join(REPO, "tools"))
+    import return_calibration
+    from torch.utils.tensorboard import SummaryWriter
+
+    run = tmp_path / "ant__mqf__1"
+    for steps in (range(0, 300), range(250, 350)):  # the second process resumed from episode 250
+        writer = SummaryWriter(str(run))
+        for step in steps:
+            writer.add_scalar("charts/episodic_return", 24.0 if step < 300 else 10.0, step * 80)
+        writer.close()
+    assert return_calibration.tensorboard_returns(str(run)) == [24.0] * 300 + [10.0] * 50
+    assert return_calibration.main([str(run), "--failure-episode", "300", "--candidates", "10", "20"]) == 0
+    assert f"| {run} | 300 | 0.0 | 1 | 5 | 9 |" in capsys.readouterr().out
+    (tmp_path / "empty").mkdir()
+    assert return_calibration.main([str(tmp_path / "empty"), "--failure-episode", "300"]) == 2
+    assert capsys.readouterr().err.startswith("error: ")
+
+
 def test_detection_report_reads_delays_and_false_alarms(tmp_path):
     """tools/detection_report.py on hand-made run folders: a behaviour alarm's delay in steps is to the step
     its statistic crossed, a return alarm's to the alarm episode's last step; an alarm before the failure is

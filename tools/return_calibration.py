@@ -10,6 +10,12 @@ exactly as that run did, so replaying detection.ReturnDetector over its returns 
 where the run with h would raise its first alarm: before the failure (a false alarm) or that many episodes
 after it. The rule printed with the table: the smallest candidate at least --margin times the largest
 statistic any healthy phase reached.
+
+A run folder may stand in for a file: its TensorBoard `charts/episodic_return`, one value per training
+episode (a resumed run's repeated episodes count once). That is the never-told series wherever the oracle
+changes nothing in training, as for MQF and IQF on the Ant (no graph switch, no exploration reset):
+
+    python tools/return_calibration.py results/ant_protocol_max/runs/ant__mqf__{1,2} --failure-episode 8000
 """
 
 from __future__ import annotations
@@ -39,6 +45,24 @@ def first_crossing(stat: list[float], threshold: float, start: int) -> float:
     return next((i - start + 1 for i in range(start, len(stat)) if stat[i] > threshold), math.inf)
 
 
+def tensorboard_returns(run_dir: str) -> list[float]:
+    """A run folder's charts/episodic_return in step order, each step once (a resumed run logs the episodes
+    after its checkpoint again, with the same values)."""
+    import glob
+
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    values = {}
+    for path in sorted(glob.glob(os.path.join(run_dir, "events.out.tfevents.*"))):
+        events = EventAccumulator(path, size_guidance={"scalars": 0})
+        events.Reload()
+        if "charts/episodic_return" in events.Tags()["scalars"]:
+            values |= {e.step: e.value for e in events.Scalars("charts/episodic_return")}
+    if not values:
+        raise ValueError(f"{run_dir}: no charts/episodic_return in its TensorBoard logs")
+    return [values[step] for step in sorted(values)]
+
+
 def calibrate(runs: dict[str, list[float]], failure: int, candidates: list[float], margin: float):
     """Per run: the healthy peak and the delays; then the threshold the rule chooses (None: no candidate fits)."""
     rows = []
@@ -55,7 +79,7 @@ def calibrate(runs: dict[str, list[float]], failure: int, candidates: list[float
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("files", nargs="+", help="one run's training team returns per file, one per line")
+    parser.add_argument("files", nargs="+", help="one run's training team returns per file (one per line) or run folder")
     parser.add_argument("--failure-episode", type=int, default=5000, help="episodes before the failure")
     parser.add_argument("--candidates", type=float, nargs="+", default=[10, 15, 20, 30, 50])
     parser.add_argument("--margin", type=float, default=2.0, help="the chosen threshold is >= margin x peak")
@@ -63,7 +87,10 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         runs = {
-            os.path.basename(f).removesuffix(".txt"): [float(x) for x in open(f).read().split()] for f in args.files
+            f.rstrip("/") if os.path.isdir(f) else os.path.basename(f).removesuffix(".txt"): tensorboard_returns(f)
+            if os.path.isdir(f)
+            else [float(x) for x in open(f).read().split()]
+            for f in args.files
         }
     except (OSError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
