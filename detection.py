@@ -27,7 +27,10 @@ Two signals:
   2 |u| for a reversed one): a matched filter for "the action did not act". Each z is standardized by its
   level on the fit's own transitions, the median over the watched agents is subtracted (a change all legs
   share, e.g. the policy's drift, is no failure), and a CUSUM S_i <- max(0, S_i + z_i - median - k) names
-  the first agent to cross h.
+  the first agent to cross h. A zero-mean noisy torque leaves z unmoved; it shows in the error's energy
+  along the torques' directions, q = min_n of |e|^2 - |e - n B|^2 (B the action's rows of the model, n a
+  torque error), which grows by |n B|^2. log q, standardized and median-subtracted in the same way, feeds a
+  second CUSUM with the same k and h ("spread"); whichever of the two crosses first names the agent.
 * team return (``ReturnDetector``): a one-sided CUSUM of the episodic team return's standardized drop
   below its running mean, in units of its running mean absolute deviation (exponential averages) and capped
   at 3, S <- max(0, S + min((mean - R) / spread, 3) - k). It times a drop; the agent it names is the one
@@ -113,60 +116,94 @@ class MoveDetector:
 
 
 class DynamicsDetector:
-    """Per agent, a linear model of its observation's change from (observation, chosen action), and a CUSUM of
-    how far its error points against the action's predicted effect, relative to the other agents' (see the
-    module docstring)."""
+    """Per agent, a linear model of its observation's change from (observation, chosen action), and two CUSUMs,
+    each relative to the other agents': of how far its error points against the action's predicted effect
+    ("effect": the torque stopped acting), and of how much of its error lies along the torques' directions
+    ("spread": the executed torque scatters around the chosen one). See the module docstring."""
 
     def __init__(self, n_agents: int, threshold: float, slack: float = 0.5, ridge: float = 1e-2):
         self.n_agents, self.threshold, self.slack, self.ridge = n_agents, threshold, slack, ridge
         self.model = None  # (n_agents, obs_dim + act_dim + 1, obs_dim), set by fit()
         self.noise = None  # (n_agents, obs_dim): the model's error variance per observation entry
         self.mean, self.sd = [0.0] * n_agents, [1.0] * n_agents  # z's level on the fit's own transitions
-        self.stat, self.steps, self.crossed_at, self.crossed_by = [0.0] * n_agents, 0, None, None
+        self.spread_mean, self.spread_sd = [0.0] * n_agents, [1.0] * n_agents  # log q's level there
+        self.stat, self.spread_stat, self.steps = [0.0] * n_agents, [0.0] * n_agents, 0
+        self.crossed_at, self.crossed_by = None, None
         self.ignored: list[int] = []  # agents already named: no longer watched
+
+    def _scaled(self, obs, actions, next_obs):
+        """u, the chosen action's predicted effect, and e, the full model's error, both in units of the error's
+        healthy spread per observation entry, and the effect's rows B (n_agents, act_dim, obs_dim) in them."""
+        x = np.concatenate([obs, actions, np.ones(obs.shape[:-1] + (1,))], -1).astype(np.float64)
+        act_dim = actions.shape[-1]
+        effect = np.einsum("and,ade->ane", x[..., -act_dim - 1 : -1], self.model[:, -act_dim - 1 : -1])
+        error = (next_obs - obs) - np.einsum("and,ade->ane", x, self.model)
+        scale = 1.0 / np.sqrt(self.noise)[:, None]
+        return effect * scale, error * scale, self.model[:, -act_dim - 1 : -1] * scale
 
     def scores(self, obs, actions, next_obs) -> np.ndarray:
         """z = <u, u - (change - prediction without the action)> / |u| in the noise's metric, u the action's
         predicted effect: about N(0, 1) while the leg moves as predicted, about |u| once its torque is gone.
         Arrays (n_agents, N, .) -> (n_agents, N)."""
-        x = np.concatenate([obs, actions, np.ones(obs.shape[:-1] + (1,))], -1).astype(np.float64)
-        act_dim = actions.shape[-1]
-        effect = np.einsum("and,ade->ane", x[..., -act_dim - 1 : -1], self.model[:, -act_dim - 1 : -1])
-        error = (next_obs - obs) - np.einsum("and,ade->ane", x, self.model)  # the full model's error
-        scale = 1.0 / np.sqrt(self.noise)[:, None]
-        u, e = effect * scale, error * scale
+        u, e, _ = self._scaled(obs, actions, next_obs)
         return -(u * e).sum(-1) / (np.linalg.norm(u, axis=-1) + 1e-6)
 
+    def spreads(self, obs, actions, next_obs) -> np.ndarray:
+        """log q, q = min over n of |e - n B|^2 subtracted from |e|^2: the energy of the error that a torque
+        error n would explain, p B^T (B B^T)^-1 B p^T with p = e B^T projected. A noisy torque adds its noise's
+        share |n B|^2; zero-mean, it leaves z unmoved. The log tames the contact steps' heavy tail.
+        Arrays (n_agents, N, .) -> (n_agents, N)."""
+        _, e, gains = self._scaled(obs, actions, next_obs)
+        projected = np.einsum("ane,ade->and", e, gains)
+        inverse = np.linalg.inv(np.einsum("ade,afe->adf", gains, gains))
+        return np.log(np.einsum("and,adf,anf->an", projected, inverse, projected) + 1e-9)
+
     def fit(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> None:
-        """Ridge regression per agent on healthy transitions (n_agents, N, .), and z's level on them. The
-        scripts refit on the replay's transitions older than a margin, so a fresh failure is never learned."""
+        """Ridge regression per agent on healthy transitions (n_agents, N, .), and z's and log q's level on
+        them. The scripts refit on the replay's transitions older than a margin, so a fresh failure is never
+        learned."""
         x = np.concatenate([obs, actions, np.ones(obs.shape[:-1] + (1,))], -1).astype(np.float64)
         change = (next_obs - obs).astype(np.float64)
         gram = np.einsum("and,ane->ade", x, x) + self.ridge * x.shape[1] * np.eye(x.shape[-1])
         self.model = np.linalg.solve(gram, np.einsum("and,ane->ade", x, change))
         self.noise = (change - np.einsum("and,ade->ane", x, self.model)).var(1) + 1e-6
-        z = self.scores(obs, actions, next_obs)
+        z, spread = self.scores(obs, actions, next_obs), self.spreads(obs, actions, next_obs)
         self.mean, self.sd = z.mean(1).tolist(), (z.std(1) + 1e-6).tolist()
+        self.spread_mean, self.spread_sd = spread.mean(1).tolist(), (spread.std(1) + 1e-6).tolist()
 
     def step(self, obs, actions, next_obs) -> None:
         self.steps += 1
         if self.model is None:
             return
-        z = self.scores(obs[:, None], actions[:, None], next_obs[:, None])[:, 0]
-        standard = np.clip((z - np.array(self.mean)) / np.array(self.sd), -3.0, 3.0)  # one odd step: no proof
+        transition = (obs[:, None], actions[:, None], next_obs[:, None])
         watched = [i for i in range(self.n_agents) if i not in self.ignored]
-        common = float(np.median(standard[watched])) if watched else 0.0  # what all legs share is no failure
-        for i in watched:
-            self.stat[i] = max(0.0, self.stat[i] + float(standard[i]) - common - self.slack)
-            if self.crossed_at is None and self.stat[i] > self.threshold:
-                self.crossed_at, self.crossed_by = self.steps, i
+        for stat, value, mean, sd in (
+            (self.stat, self.scores(*transition)[:, 0], self.mean, self.sd),
+            (self.spread_stat, self.spreads(*transition)[:, 0], self.spread_mean, self.spread_sd),
+        ):
+            standard = np.clip((value - np.array(mean)) / np.array(sd), -3.0, 3.0)  # one odd step: no proof
+            common = float(np.median(standard[watched])) if watched else 0.0  # what all legs share is no failure
+            for i in watched:
+                stat[i] = max(0.0, stat[i] + float(standard[i]) - common - self.slack)
+                if self.crossed_at is None and stat[i] > self.threshold:
+                    self.crossed_at, self.crossed_by = self.steps, i
 
-    suspect, forget = MoveDetector.suspect, MoveDetector.forget
+    suspect = MoveDetector.suspect
+
+    def forget(self, agent: int) -> None:
+        MoveDetector.forget(self, agent)
+        self.spread_stat = [0.0] * self.n_agents
+
+    def restart(self) -> None:
+        """Both statistics back to 0 and no crossing (the offline probes, after each alarm they count)."""
+        self.stat, self.spread_stat, self.crossed_at, self.crossed_by = [0.0] * self.n_agents, [0.0] * self.n_agents, None, None  # fmt: skip
 
     def state_dict(self) -> dict:
         fitted = self.model is not None
         return {"model": self.model.tolist() if fitted else None, "noise": self.noise.tolist() if fitted else None,
                 "mean": list(self.mean), "sd": list(self.sd), "stat": list(self.stat), "steps": self.steps,
+                "spread_mean": list(self.spread_mean), "spread_sd": list(self.spread_sd),
+                "spread_stat": list(self.spread_stat),
                 "crossed_at": self.crossed_at, "crossed_by": self.crossed_by, "ignored": list(self.ignored)}  # fmt: skip
 
     def load_state_dict(self, state: dict) -> None:
@@ -174,6 +211,8 @@ class DynamicsDetector:
         self.model = np.array(state["model"]) if fitted else None
         self.noise = np.array(state["noise"]) if fitted else None
         self.mean, self.sd, self.stat = list(state["mean"]), list(state["sd"]), list(state["stat"])
+        self.spread_mean, self.spread_sd = list(state["spread_mean"]), list(state["spread_sd"])
+        self.spread_stat = list(state["spread_stat"])
         self.steps, self.crossed_at, self.crossed_by = state["steps"], state["crossed_at"], state["crossed_by"]
         self.ignored = list(state.get("ignored", []))
 
@@ -239,6 +278,9 @@ class Detector:
         self.alarm = {"episode": episode, "global_step": global_step, "agent": self.agents[suspect]}
         self.alarm["crossed_at_step"] = self.moves.crossed_at  # the env step the behaviour statistic crossed h
         self.alarm |= {"move_cusum": dict(zip(self.agents, [round(s, 3) for s in self.moves.stat], strict=True))}
+        if isinstance(self.moves, DynamicsDetector):
+            spread = [round(s, 3) for s in self.moves.spread_stat]
+            self.alarm |= {"spread_cusum": dict(zip(self.agents, spread, strict=True))}
         if isinstance(self.moves, MoveDetector):
             self.alarm |= {"unexplained_failures": dict(zip(self.agents, self.moves.failures, strict=True))}
             self.alarm |= {"clean_moves": dict(zip(self.agents, self.moves.attempts, strict=True))}

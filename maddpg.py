@@ -95,7 +95,7 @@ class Args:
     detection_threshold: float = 20.0
     """the behaviour detector's CUSUM threshold [chosen offline on seed 2: docs/detection.md]"""
     return_threshold: float = 30.0
-    """the return detector's CUSUM threshold [not calibrated on the Ant]"""
+    """the return detector's CUSUM threshold [calibrated on two MQF runs; blind to a zero leg: docs/detection.md]"""
     eval_every: int = 1000
     """greedy evaluation every this many training episodes"""
     eval_episodes: int = 100

@@ -147,6 +147,43 @@ def test_dynamics_detector_pins_the_leg_whose_torque_stopped_mattering():
     assert restored.state_dict() == detector.state_dict()
 
 
+def test_dynamics_detector_finds_a_noisy_torque_by_its_spread():
+    """Synthetic legs as above; agent 2's executed torque gets N(0, 1) noise on top of the chosen one. Its
+    error then carries |n B|^2 along the torques' directions (q's healthy level is the error noise's, 0.01 per
+    entry), so log q jumps and the spread CUSUM names it within a few steps; the noise is zero-mean, so the
+    effect statistic z stays put. By hand for one step: an error that is exactly a torque error n through B
+    has q = |n B|^2 in the noise's metric."""
+    rng = np.random.default_rng(1)
+    n, obs_dim, act_dim = 4, 6, 2
+    gains = rng.normal(size=(n, act_dim, obs_dim))
+
+    def transitions(steps, noisy=None):
+        obs, actions = rng.normal(size=(n, steps, obs_dim)), rng.uniform(-1, 1, (n, steps, act_dim))
+        executed = actions.copy()
+        if noisy is not None:
+            executed[noisy] += rng.normal(size=(steps, act_dim))
+        change = np.einsum("nsk,nke->nse", executed, gains) + 0.1 * rng.normal(size=(n, steps, obs_dim))
+        return obs, actions, obs + change
+
+    detector = detection.DynamicsDetector(n, threshold=20.0)
+    detector.fit(*transitions(4000))
+    for o, a, o2 in zip(*(x.transpose(1, 0, 2) for x in transitions(1000)), strict=True):
+        detector.step(o, a, o2)
+    assert detector.crossed_at is None and max(detector.spread_stat) < 20  # healthy: no alarm in 1000 steps
+    for o, a, o2 in zip(*(x.transpose(1, 0, 2) for x in transitions(30, noisy=2)), strict=True):
+        detector.step(o, a, o2)
+    assert detector.crossed_by == 2 and detector.crossed_at <= 1010 and detector.stat[2] < 20
+    obs, actions = np.zeros((n, 1, obs_dim)), np.zeros((n, 1, act_dim))
+    torque_error = np.array([0.3, -0.2])
+    model_b = detector.model[:, obs_dim : obs_dim + act_dim]  # the fitted gains
+    next_obs = obs + detector.model[:, -1][:, None] + np.einsum("k,nke->ne", torque_error, model_b)[:, None]
+    q = np.exp(detector.spreads(obs, actions, next_obs))[:, 0]
+    by_hand = (np.einsum("k,nke->ne", torque_error, model_b) ** 2 / detector.noise).sum(-1)
+    assert q == pytest.approx(by_hand, rel=1e-6)
+    detector.forget(2)
+    assert detector.spread_stat == [0.0] * n and detector.ignored == [2]
+
+
 @pytest.mark.parametrize(
     "argv,message",
     [
@@ -379,6 +416,8 @@ def test_the_detection_probe_reads_real_checkpoints_and_refuses_others(monkeypat
     failure = json.loads((tmp_path / "runs" / "r" / "summary.json").read_text())["before"]["global_step"]
     replay = detection_probe.probe_replay(detection_probe.load("runs/r/checkpoint.pt"), failure, threshold=20)
     assert replay["healthy_steps"] == failure - 170 and isinstance(replay["false_alarms"], int)
+    healthy = detection_probe.probe_replay(detection_probe.load("runs/r/malfunction.pt"), None, threshold=20)
+    assert healthy["first_alarm_after_failure"] is None and len(healthy["false_alarm_steps"]) == healthy["false_alarms"]
     torch.save({"script": "maddpg.py", "format": 3, "memory": {}}, tmp_path / "other.pt")
     for path, message in (("other.pt", "is from maddpg.py format 3"), ("none.pt", "no file at none.pt")):
         proc = subprocess.run([sys.executable, os.path.join(REPO, "tools", "detection_probe.py"), "policy", path],

@@ -10,7 +10,9 @@ false alarms, and for each leg mode --failure-episodes episodes with --agent's l
 the first alarm and the agent it names (the statistics restart for each mode).
 replay: the scripts' refit protocol (a refit every REFIT_EVERY episodes, taken as REFIT_EVERY x
 max_episode_steps steps) replayed over a checkpoint's replay memory that spans the failure at --failure-step
-(the global step of the run's "before" test row): false alarms before it, the first alarm after it.
+(the global step of the run's "before" test row): false alarms before it, the first alarm after it; without
+--failure-step (a malfunction.pt: its replay is all healthy) the false alarms only, and the global steps at
+which they fire.
 Files load with torch.load(weights_only=True); a file of another script or format is a one-line error.
 """
 
@@ -30,7 +32,10 @@ sys.path.insert(0, ROOT)
 import detection  # noqa: E402
 import iqf_mqf_ca as qf_script  # noqa: E402
 
-MODES = (("zero", None), ("weak", 0.25), ("noisy", 0.5), ("reversed", None), ("lock", None))
+# (key, mode, strength): the leg modes probed, noisy at the scripts' default std and (last, so that the others
+# play as before it was added) at twice it
+MODES = (("zero", "zero", None), ("weak", "weak", 0.25), ("noisy", "noisy", 0.5), ("reversed", "reversed", None),
+         ("lock", "lock", None), ("noisy_1.0", "noisy", 1.0))  # fmt: skip
 
 
 def load(path: str) -> dict:
@@ -56,14 +61,16 @@ def chronological(memory: dict) -> dict[str, np.ndarray]:
     return {k: memory[k].numpy()[:, order] for k in ("obs", "actions", "next_obs")}
 
 
-def cusum_alarms(detector: detection.DynamicsDetector, obs, actions, next_obs) -> list[tuple[int, int]]:
-    """Feed transitions (n_agents, T, .) one by one; every crossing is an alarm (step, agent), then restart."""
+def cusum_alarms(detector: detection.DynamicsDetector, obs, actions, next_obs) -> list[tuple[int, int, str]]:
+    """Feed transitions (n_agents, T, .) one by one; every crossing is an alarm (step, agent, the statistic
+    that crossed: effect or spread), then both statistics restart."""
     alarms = []
     for t in range(obs.shape[1]):
         detector.step(obs[:, t], actions[:, t], next_obs[:, t])
         if detector.crossed_at is not None:
-            alarms.append((t, detector.crossed_by))
-            detector.stat, detector.crossed_at, detector.crossed_by = [0.0] * detector.n_agents, None, None
+            i = detector.crossed_by
+            alarms.append((t, i, "effect" if detector.stat[i] > detector.threshold else "spread"))
+            detector.restart()
     return alarms
 
 
@@ -103,29 +110,29 @@ def probe_policy(saved: dict, healthy_episodes: int, failure_episodes: int, agen
     healthy = play(healthy_episodes, 10_000)
     out = {"seed": args.seed, "threshold": threshold, "agent": agent, "healthy_steps": healthy[0].shape[1]}
     out["healthy_alarms"] = cusum_alarms(detector, *healthy)
-    for mode, strength in MODES:
-        detector.stat, detector.crossed_at, detector.crossed_by = [0.0] * env.n_agents, None, None
+    for key, mode, strength in MODES:
+        detector.restart()
         env.set_malfunction(agent, mode, strength=strength)
         failed = play(failure_episodes, 20_000)
         env.set_malfunction(None)
         alarms = cusum_alarms(detector, *failed)
         first = alarms[0] if alarms else None
-        out[mode] = {"steps": failed[0].shape[1], "first_alarm_step": first and first[0] + 1,
-                     "named": first and env.agents[first[1]], "alarms": len(alarms)}  # fmt: skip
+        out[key] = {"steps": failed[0].shape[1], "first_alarm_step": first and first[0] + 1,
+                     "named": first and env.agents[first[1]], "by": first and first[2], "alarms": len(alarms)}  # fmt: skip
     env.close()
     return out
 
 
-def probe_replay(saved: dict, failure_step: int, threshold: float) -> dict:
+def probe_replay(saved: dict, failure_step: int | None, threshold: float) -> dict:
     replay = chronological(saved["memory"])
     total = replay["obs"].shape[1]
     first_step = saved["loop"]["global_step"] - total  # the global step of the oldest transition
-    failure = failure_step - first_step
+    failure = total if failure_step is None else failure_step - first_step  # none: every step is healthy
     needed, every = (
         detection.FIT_WINDOW + detection.FIT_MARGIN,
         detection.REFIT_EVERY * saved["args"]["max_episode_steps"],
     )
-    if not needed <= failure < total:
+    if not needed <= failure < total + (failure_step is None):
         raise ValueError(f"--failure-step {failure_step} is not inside the replay (steps {first_step + needed} to "
                          f"{first_step + total - 1} can be probed)")  # fmt: skip
     detector = detection.DynamicsDetector(replay["obs"].shape[0], threshold)
@@ -134,11 +141,17 @@ def probe_replay(saved: dict, failure_step: int, threshold: float) -> dict:
         fit = slice(start - needed, start - detection.FIT_MARGIN)
         detector.fit(*(replay[k][:, fit] for k in ("obs", "actions", "next_obs")))
         chunk = slice(start, min(start + every, total))
-        alarms += [(start + t - failure, a) for t, a in cusum_alarms(detector, *(replay[k][:, chunk] for k in
-                                                                                 ("obs", "actions", "next_obs")))]  # fmt: skip
+        chunk_alarms = cusum_alarms(detector, *(replay[k][:, chunk] for k in ("obs", "actions", "next_obs")))
+        alarms += [(start + t - failure, a, by) for t, a, by in chunk_alarms]
     before, after = [a for a in alarms if a[0] < 0], [a for a in alarms if a[0] >= 0]
-    return {"threshold": threshold, "healthy_steps": failure - needed, "false_alarms": len(before),
-            "first_false_alarms": before[:5], "first_alarm_after_failure": after[0] if after else None}  # fmt: skip
+    out = {"threshold": threshold, "healthy_steps": failure - needed, "first_healthy_step": first_step + needed}
+    out["false_alarms"] = len(before)
+    out["false_alarms_by_agent"] = np.bincount([a[1] for a in before], minlength=replay["obs"].shape[0]).tolist()
+    out["false_alarms_by_statistic"] = {by: sum(a[2] == by for a in before) for by in ("effect", "spread")}
+    out["false_alarm_steps"] = [first_step + failure + a[0] for a in before]  # global steps
+    out["first_false_alarms"] = before[:5]
+    out["first_alarm_after_failure"] = after[0] if after else None
+    return out
 
 
 def main() -> None:
@@ -149,14 +162,13 @@ def main() -> None:
     parser.add_argument("--healthy-episodes", type=int, default=40, help="policy: healthy episodes")
     parser.add_argument("--failure-episodes", type=int, default=5, help="policy: episodes per leg mode")
     parser.add_argument("--agent", default="agent_1", help="policy: the leg that fails")
-    parser.add_argument("--failure-step", type=int, help="replay: the global step at which the leg failed")
+    parser.add_argument("--failure-step", type=int, help="replay: the global step at which the leg failed (none: "
+                        "the whole replay is healthy, as in a malfunction.pt, and only false alarms are counted)")  # fmt: skip
     parser.add_argument("--out", help="also write the numbers to this JSON file")
     cli = parser.parse_args()
     try:
         if cli.threshold <= 0 or min(cli.healthy_episodes, cli.failure_episodes) < 1:
             raise ValueError("--threshold must be > 0 and the episode counts >= 1")
-        if cli.kind == "replay" and cli.failure_step is None:
-            raise ValueError("replay needs --failure-step")
         saved = load(cli.path)
         if cli.kind == "policy":
             result = probe_policy(saved, cli.healthy_episodes, cli.failure_episodes, cli.agent, cli.threshold)

@@ -79,7 +79,9 @@ def calibrate(runs: dict[str, list[float]], failure: int, candidates: list[float
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("files", nargs="+", help="one run's training team returns per file (one per line) or run folder")
+    parser.add_argument(
+        "files", nargs="+", help="one run's training team returns per file (one per line) or run folder"
+    )
     parser.add_argument("--failure-episode", type=int, default=5000, help="episodes before the failure")
     parser.add_argument("--candidates", type=float, nargs="+", default=[10, 15, 20, 30, 50])
     parser.add_argument("--margin", type=float, default=2.0, help="the chosen threshold is >= margin x peak")
