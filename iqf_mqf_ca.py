@@ -260,7 +260,7 @@ def provenance() -> dict:
 
 
 BRANCH = {"algo", "relational_graph", "malfunction_mode", "malfunction_agent", "replay_action", "branch_from"}
-BRANCH |= {"malfunction_checkpoint", "exp_name"}  # what a branch from a malfunction.pt may change besides RESUMABLE
+BRANCH |= {"malfunction_checkpoint", "exp_name", "malfunction_strength"}  # what a branch may change besides RESUMABLE
 BRANCH |= {"max_grad_norm", "target_value", "top_fraction"}  # post-malfunction stabilisers, for ablations
 BRANCH |= {"detection", "detection_threshold", "return_threshold", "later_malfunctions"}  # a trained team
 METHODS = {"iqf": "IQF", "mqf": "MQF", "ca-mqf": "CA-MQF"}

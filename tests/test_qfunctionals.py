@@ -407,6 +407,10 @@ def test_a_branch_may_change_the_stabilisers_after_the_malfunction(tmp_path):
     assert [r for r in top if r["phase"] == "after"] != [r for r in full if r["phase"] == "after"]
     config = json.loads((tmp_path / "runs" / "top" / "config.json").read_text())
     assert config["target_value"] == "top-mean" and config["max_grad_norm"] == 0.1
+    run(tmp_path, "--algo", "mqf", "--run-name", "noisy", *branch, "--malfunction-mode", "noisy", "--malfunction-strength", "1.0")  # fmt: skip
+    assert [r for r in read_rows(tmp_path / "runs" / "noisy") if r["phase"] == "before"] == before
+    config = json.loads((tmp_path / "runs" / "noisy" / "config.json").read_text())
+    assert config["malfunction_mode"] == "noisy" and config["malfunction_strength"] == 1.0
 
 
 def test_bad_branches_are_refused_and_write_nothing(ca_run, run_main, tmp_path):
