@@ -120,29 +120,36 @@ def test_a_script_with_detection_names_green_and_reacts_to_its_alarm(tmp_path):
     assert "episode 3" in proc.stdout and "green malfunctions" in proc.stdout
 
 
+def synthetic_legs(rng, gains, steps, failed=None, noisy=None):
+    """Transitions (n, steps, .) of legs whose observation changes by the executed torque through `gains` plus
+    noise of std 0.1; leg `failed` executes zero, leg `noisy` its chosen torque plus N(0, 1)."""
+    n, act_dim, obs_dim = gains.shape
+    obs, actions = rng.normal(size=(n, steps, obs_dim)), rng.uniform(-1, 1, (n, steps, act_dim))
+    executed = actions.copy()
+    if failed is not None:
+        executed[failed] = 0.0
+    if noisy is not None:
+        executed[noisy] += rng.normal(size=(steps, act_dim))
+    change = np.einsum("nsk,nke->nse", executed, gains) + 0.1 * rng.normal(size=(n, steps, obs_dim))
+    return obs, actions, obs + change
+
+
+def feed(detector, transitions):
+    for o, a, o2 in zip(*(x.transpose(1, 0, 2) for x in transitions), strict=True):
+        detector.step(o, a, o2)
+
+
 def test_dynamics_detector_pins_the_leg_whose_torque_stopped_mattering():
     """Synthetic legs: each observation changes by B_i a_i plus noise; agent 1's torque then stops acting."""
     rng = np.random.default_rng(0)
-    n, obs_dim, act_dim = 3, 4, 2
-    gains = rng.normal(size=(n, act_dim, obs_dim))
-
-    def transitions(steps, failed=None):
-        obs, actions = rng.normal(size=(n, steps, obs_dim)), rng.uniform(-1, 1, (n, steps, act_dim))
-        executed = actions.copy()
-        if failed is not None:
-            executed[failed] = 0.0
-        change = np.einsum("nsk,nke->nse", executed, gains) + 0.1 * rng.normal(size=(n, steps, obs_dim))
-        return obs, actions, obs + change
-
-    detector = detection.DynamicsDetector(n, threshold=20.0)
-    detector.fit(*transitions(2000))
-    for o, a, o2 in zip(*(x.transpose(1, 0, 2) for x in transitions(600)), strict=True):
-        detector.step(o, a, o2)
+    gains = rng.normal(size=(3, 2, 4))
+    detector = detection.DynamicsDetector(3, threshold=20.0)
+    detector.fit(*synthetic_legs(rng, gains, 2000))
+    feed(detector, synthetic_legs(rng, gains, 600))
     assert detector.crossed_at is None and max(detector.stat) < 20  # healthy: no alarm in 500 active steps
-    for o, a, o2 in zip(*(x.transpose(1, 0, 2) for x in transitions(50, failed=1)), strict=True):
-        detector.step(o, a, o2)
+    feed(detector, synthetic_legs(rng, gains, 50, failed=1))
     assert detector.crossed_by == 1 and detector.crossed_at <= 610
-    restored = detection.DynamicsDetector(n, threshold=20.0)
+    restored = detection.DynamicsDetector(3, threshold=20.0)
     restored.load_state_dict(json.loads(json.dumps(detector.state_dict())))
     assert restored.state_dict() == detector.state_dict()
 
@@ -156,22 +163,11 @@ def test_dynamics_detector_finds_a_noisy_torque_by_its_spread():
     rng = np.random.default_rng(1)
     n, obs_dim, act_dim = 4, 6, 2
     gains = rng.normal(size=(n, act_dim, obs_dim))
-
-    def transitions(steps, noisy=None):
-        obs, actions = rng.normal(size=(n, steps, obs_dim)), rng.uniform(-1, 1, (n, steps, act_dim))
-        executed = actions.copy()
-        if noisy is not None:
-            executed[noisy] += rng.normal(size=(steps, act_dim))
-        change = np.einsum("nsk,nke->nse", executed, gains) + 0.1 * rng.normal(size=(n, steps, obs_dim))
-        return obs, actions, obs + change
-
     detector = detection.DynamicsDetector(n, threshold=20.0)
-    detector.fit(*transitions(4000))
-    for o, a, o2 in zip(*(x.transpose(1, 0, 2) for x in transitions(1000)), strict=True):
-        detector.step(o, a, o2)
+    detector.fit(*synthetic_legs(rng, gains, 4000))
+    feed(detector, synthetic_legs(rng, gains, 1000))
     assert detector.crossed_at is None and max(detector.spread_stat) < 20  # healthy: no alarm in 1000 steps
-    for o, a, o2 in zip(*(x.transpose(1, 0, 2) for x in transitions(30, noisy=2)), strict=True):
-        detector.step(o, a, o2)
+    feed(detector, synthetic_legs(rng, gains, 30, noisy=2))
     assert detector.crossed_by == 2 and detector.crossed_at <= 1010 and detector.stat[2] < 20
     obs, actions = np.zeros((n, 1, obs_dim)), np.zeros((n, 1, act_dim))
     torque_error = np.array([0.3, -0.2])
