@@ -99,9 +99,9 @@ def test_protocol_presets(fake):
     ant = runner.plan(
         runner.Args(protocol="ant", scripts_dir=str(fake), workdir=str(fake)), ["--total-episodes", "600"]
     )
-    # Seed by seed, MQF first (CA-MQF branches from it), MADDPG (the slowest) after all the QF runs.
-    assert [j.name for j in ant] == [f"ant__{m}__{s}" for s in (1, 2, 3) for m in ("mqf", "ca-mqf", "iqf")] + [
-        f"ant__maddpg__{s}" for s in (1, 2, 3)
+    # Seed by seed MQF, then CA-MQF (it branches from MQF); then IQF, then MADDPG (the slowest), each by seed.
+    assert [j.name for j in ant] == [f"ant__{m}__{s}" for s in (1, 2, 3) for m in ("mqf", "ca-mqf")] + [
+        f"ant__{m}__{s}" for m in ("iqf", "maddpg") for s in (1, 2, 3)
     ]
     cmds = {j.name: j.cmd for j in ant}
     assert cmds["ant__mqf__2"][2:5] == ["--algo", "mqf", "--malfunction-checkpoint"] and len(ant) == 12

@@ -93,11 +93,12 @@ PROTOCOLS = {
         ],
     },
     # MQF and CA-MQF are identical until the graph switches: CA-MQF branches from MQF's malfunction.pt
-    # (BRANCH:mqf), so one pre-malfunction training serves both. Seed by seed, the slow MADDPG last.
+    # (BRANCH:mqf), so one pre-malfunction training serves both. MQF and CA-MQF seed by seed first (the
+    # paper's comparison), then IQF for every seed, then the slow MADDPG.
     "ant": {
         "seeds": [1, 2, 3],
         "seed_major": True,
-        "late": ["maddpg"],
+        "late": ["iqf", "maddpg"],
         "runs": [
             ("mqf", "iqf_mqf_ca.py", ["--algo", "mqf", "--malfunction-checkpoint"]),
             ("ca-mqf", "iqf_mqf_ca.py", ["--algo", "ca-mqf", "--branch-from", "BRANCH:mqf"]),
@@ -190,7 +191,7 @@ def plan(args: Args, extra: list[str]) -> list[Job]:
         jobs.append(Job(name, cmd, state, after and run_name(after, combo, seed), wait_for))
     if args.protocol and PROTOCOLS[args.protocol].get("seed_major"):
         late, labels = PROTOCOLS[args.protocol]["late"], [m[0] for m in methods]
-        order = {j.name: (m[0] in late, s, labels.index(m[0])) for j, (m, _, s) in zip(
+        order = {j.name: (late.index(m[0]) + 1 if m[0] in late else 0, s, labels.index(m[0])) for j, (m, _, s) in zip(
             jobs, itertools.product(methods, parse_grid(args.grid), seeds), strict=True)}  # fmt: skip
         jobs.sort(key=lambda j: order[j.name])
     return jobs
