@@ -141,22 +141,28 @@ class DynamicsDetector:
         scale = 1.0 / np.sqrt(self.noise)[:, None]
         return effect * scale, error * scale, self.model[:, -act_dim - 1 : -1] * scale
 
-    def scores(self, obs, actions, next_obs) -> np.ndarray:
-        """z = <u, u - (change - prediction without the action)> / |u| in the noise's metric, u the action's
-        predicted effect: about N(0, 1) while the leg moves as predicted, about |u| once its torque is gone.
-        Arrays (n_agents, N, .) -> (n_agents, N)."""
-        u, e, _ = self._scaled(obs, actions, next_obs)
-        return -(u * e).sum(-1) / (np.linalg.norm(u, axis=-1) + 1e-6)
+    def scores_and_spreads(self, obs, actions, next_obs) -> tuple[np.ndarray, np.ndarray]:
+        """Both scores from one pass over the model. Arrays (n_agents, N, .) -> two (n_agents, N).
 
-    def spreads(self, obs, actions, next_obs) -> np.ndarray:
-        """log q, q = min over n of |e - n B|^2 subtracted from |e|^2: the energy of the error that a torque
-        error n would explain, p B^T (B B^T)^-1 B p^T with p = e B^T projected. A noisy torque adds its noise's
-        share |n B|^2; zero-mean, it leaves z unmoved. The log tames the contact steps' heavy tail.
-        Arrays (n_agents, N, .) -> (n_agents, N)."""
-        _, e, gains = self._scaled(obs, actions, next_obs)
+        z = <u, u - (change - prediction without the action)> / |u| in the noise's metric, u the action's
+        predicted effect: about N(0, 1) while the leg moves as predicted, about |u| once its torque is gone.
+
+        log q, q = min over n of |e - n B|^2 subtracted from |e|^2: the energy of the error that a torque
+        error n would explain, p (B B^T)^-1 p^T with p = e B^T projected. A noisy torque adds its noise's
+        share |n B|^2; zero-mean, it leaves z unmoved. The log tames the contact steps' heavy tail."""
+        u, e, gains = self._scaled(obs, actions, next_obs)
+        z = -(u * e).sum(-1) / (np.linalg.norm(u, axis=-1) + 1e-6)
         projected = np.einsum("ane,ade->and", e, gains)
         inverse = np.linalg.inv(np.einsum("ade,afe->adf", gains, gains))
-        return np.log(np.einsum("and,adf,anf->an", projected, inverse, projected) + 1e-9)
+        return z, np.log(np.einsum("and,adf,anf->an", projected, inverse, projected) + 1e-9)
+
+    def scores(self, obs, actions, next_obs) -> np.ndarray:
+        """The effect score z alone (see scores_and_spreads)."""
+        return self.scores_and_spreads(obs, actions, next_obs)[0]
+
+    def spreads(self, obs, actions, next_obs) -> np.ndarray:
+        """The spread score log q alone (see scores_and_spreads)."""
+        return self.scores_and_spreads(obs, actions, next_obs)[1]
 
     def fit(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> None:
         """Ridge regression per agent on healthy transitions (n_agents, N, .), and z's and log q's level on
@@ -167,7 +173,7 @@ class DynamicsDetector:
         gram = np.einsum("and,ane->ade", x, x) + self.ridge * x.shape[1] * np.eye(x.shape[-1])
         self.model = np.linalg.solve(gram, np.einsum("and,ane->ade", x, change))
         self.noise = (change - np.einsum("and,ade->ane", x, self.model)).var(1) + 1e-6
-        z, spread = self.scores(obs, actions, next_obs), self.spreads(obs, actions, next_obs)
+        z, spread = self.scores_and_spreads(obs, actions, next_obs)
         self.mean, self.sd = z.mean(1).tolist(), (z.std(1) + 1e-6).tolist()
         self.spread_mean, self.spread_sd = spread.mean(1).tolist(), (spread.std(1) + 1e-6).tolist()
 
@@ -175,11 +181,11 @@ class DynamicsDetector:
         self.steps += 1
         if self.model is None:
             return
-        transition = (obs[:, None], actions[:, None], next_obs[:, None])
+        z, spread = self.scores_and_spreads(obs[:, None], actions[:, None], next_obs[:, None])
         watched = [i for i in range(self.n_agents) if i not in self.ignored]
         for stat, value, mean, sd in (
-            (self.stat, self.scores(*transition)[:, 0], self.mean, self.sd),
-            (self.spread_stat, self.spreads(*transition)[:, 0], self.spread_mean, self.spread_sd),
+            (self.stat, z[:, 0], self.mean, self.sd),
+            (self.spread_stat, spread[:, 0], self.spread_mean, self.spread_sd),
         ):
             standard = np.clip((value - np.array(mean)) / np.array(sd), -3.0, 3.0)  # one odd step: no proof
             common = float(np.median(standard[watched])) if watched else 0.0  # what all legs share is no failure
