@@ -31,6 +31,14 @@ Two signals:
   along the torques' directions, q = min_n of |e|^2 - |e - n B|^2 (B the action's rows of the model, n a
   torque error), which grows by |n B|^2. log q, standardized and median-subtracted in the same way, feeds a
   second CUSUM with the same k and h ("spread"); whichever of the two crosses first names the agent.
+  An effect crossing is a candidate until it is confirmed: the model is refitted on the CONFIRM_STEPS
+  transitions that follow it, and the alarm stands if the candidate leg's torque gain there, g = <B', B> /
+  |B|^2 (B the healthy fit's torque rows, B' the refit's, in the healthy error's metric), is below
+  CONFIRM_GAIN times the median gain of the other watched legs: a failed torque (zero, weak, locked,
+  reversed) has lost its effect on the leg's motion, while a policy that moves into states the healthy
+  model never saw (a collapsing gait while the team learns) changes every leg's fit alike. A rejected
+  candidate restarts both statistics. A spread crossing needs no confirmation (a scattered torque lowers
+  the gain no more than such a policy change does).
 * team return (``ReturnDetector``): a one-sided CUSUM of the episodic team return's standardized drop
   below its running mean, in units of its running mean absolute deviation (exponential averages) and capped
   at 3, S <- max(0, S + min((mean - R) / spread, 3) - k). It times a drop; the agent it names is the one
@@ -49,6 +57,9 @@ DETECTIONS = ("oracle", "behaviour", "return")
 # end FIT_MARGIN steps ago: a failure younger than the margin is never learned as the healthy relation
 # [chosen offline on seed 2's replay and policy: docs/detection.md].
 FIT_WINDOW, FIT_MARGIN, REFIT_EVERY = 10_000, 2_000, 50
+# An effect crossing is confirmed on the CONFIRM_STEPS steps after it when the leg's refitted torque gain is
+# below CONFIRM_GAIN of the other legs' [chosen on seed 2's replay and policy, max target: docs/detection.md].
+CONFIRM_STEPS, CONFIRM_GAIN = 1_000, 0.4
 
 
 class MoveDetector:
@@ -121,15 +132,22 @@ class DynamicsDetector:
     ("effect": the torque stopped acting), and of how much of its error lies along the torques' directions
     ("spread": the executed torque scatters around the chosen one). See the module docstring."""
 
-    def __init__(self, n_agents: int, threshold: float, slack: float = 0.5, ridge: float = 1e-2):
+    def __init__(self, n_agents: int, threshold: float, slack: float = 0.5, ridge: float = 1e-2,
+                 confirm_steps: int | None = None, confirm_gain: float | None = None):  # fmt: skip
+        """confirm_steps, confirm_gain: None reads CONFIRM_STEPS, CONFIRM_GAIN; confirm_steps 0 confirms
+        every crossing at once."""
         self.n_agents, self.threshold, self.slack, self.ridge = n_agents, threshold, slack, ridge
+        self.confirm_steps = CONFIRM_STEPS if confirm_steps is None else confirm_steps
+        self.confirm_gain = CONFIRM_GAIN if confirm_gain is None else confirm_gain
         self.model = None  # (n_agents, obs_dim + act_dim + 1, obs_dim), set by fit()
         self.noise = None  # (n_agents, obs_dim): the model's error variance per observation entry
         self.mean, self.sd = [0.0] * n_agents, [1.0] * n_agents  # z's level on the fit's own transitions
         self.spread_mean, self.spread_sd = [0.0] * n_agents, [1.0] * n_agents  # log q's level there
         self.stat, self.spread_stat, self.steps = [0.0] * n_agents, [0.0] * n_agents, 0
-        self.crossed_at, self.crossed_by = None, None
+        self.crossed_at, self.crossed_by, self.crossed_score = None, None, None  # the score: effect or spread
         self.ignored: list[int] = []  # agents already named: no longer watched
+        self.candidate, self.window = None, []  # an effect crossing (step, agent) and the steps after it
+        self.rejected, self.gain_ratio = 0, None  # candidates refused so far; the last confirmation's ratio
 
     def _scaled(self, obs, actions, next_obs):
         """u, the chosen action's predicted effect, and e, the full model's error, both in units of the error's
@@ -164,15 +182,33 @@ class DynamicsDetector:
         """The spread score log q alone (see scores_and_spreads)."""
         return self.scores_and_spreads(obs, actions, next_obs)[1]
 
+    def _ridge(self, obs, actions, next_obs) -> tuple[np.ndarray, np.ndarray]:
+        """Per agent, the ridge regression of the observation's change on (obs, actions, 1) and its error
+        variance per observation entry."""
+        x = np.concatenate([obs, actions, np.ones(obs.shape[:-1] + (1,))], -1).astype(np.float64)
+        change = (next_obs - obs).astype(np.float64)
+        gram = np.einsum("and,ane->ade", x, x) + self.ridge * x.shape[1] * np.eye(x.shape[-1])
+        model = np.linalg.solve(gram, np.einsum("and,ane->ade", x, change))
+        return model, (change - np.einsum("and,ade->ane", x, model)).var(1) + 1e-6
+
+    def gain_ratios(self, obs, actions, next_obs) -> np.ndarray:
+        """Refit on these transitions (n_agents, N, .); per agent its torque gain g_i = <B'_i, B_i> / |B_i|^2
+        (B the fitted model's torque rows, B' the refit's, in the fitted error's metric) over the median
+        gain of the other watched agents: about 1 for a healthy leg, about f for a torque weakened to f, 0
+        for a zero or locked one, negative for a reversed one."""
+        act_dim, scale = actions.shape[-1], 1.0 / np.sqrt(self.noise)[:, None]
+        old = self.model[:, -act_dim - 1 : -1] * scale
+        new = self._ridge(obs, actions, next_obs)[0][:, -act_dim - 1 : -1] * scale
+        gain = (old * new).sum((1, 2)) / (old * old).sum((1, 2))
+        watched = [i for i in range(self.n_agents) if i not in self.ignored]
+        others = [np.median([gain[j] for j in watched if j != i] or [1.0]) for i in range(self.n_agents)]
+        return gain / np.array(others)
+
     def fit(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> None:
         """Ridge regression per agent on healthy transitions (n_agents, N, .), and z's and log q's level on
         them. The scripts refit on the replay's transitions older than a margin, so a fresh failure is never
         learned."""
-        x = np.concatenate([obs, actions, np.ones(obs.shape[:-1] + (1,))], -1).astype(np.float64)
-        change = (next_obs - obs).astype(np.float64)
-        gram = np.einsum("and,ane->ade", x, x) + self.ridge * x.shape[1] * np.eye(x.shape[-1])
-        self.model = np.linalg.solve(gram, np.einsum("and,ane->ade", x, change))
-        self.noise = (change - np.einsum("and,ade->ane", x, self.model)).var(1) + 1e-6
+        self.model, self.noise = self._ridge(obs, actions, next_obs)
         z, spread = self.scores_and_spreads(obs, actions, next_obs)
         self.mean, self.sd = z.mean(1).tolist(), (z.std(1) + 1e-6).tolist()
         self.spread_mean, self.spread_sd = spread.mean(1).tolist(), (spread.std(1) + 1e-6).tolist()
@@ -191,26 +227,45 @@ class DynamicsDetector:
             common = float(np.median(standard[watched])) if watched else 0.0  # what all legs share is no failure
             for i in watched:
                 stat[i] = max(0.0, stat[i] + float(standard[i]) - common - self.slack)
-                if self.crossed_at is None and stat[i] > self.threshold:
-                    self.crossed_at, self.crossed_by = self.steps, i
+                if self.crossed_at is None and self.candidate is None and stat[i] > self.threshold:
+                    if stat is self.stat and self.confirm_steps:
+                        self.candidate = (self.steps, i)  # the effect score: confirmed on the steps to come
+                    else:
+                        self.crossed_at, self.crossed_by, self.gain_ratio = self.steps, i, None
+                        self.crossed_score = "effect" if stat is self.stat else "spread"
+        if self.candidate is not None and self.steps > self.candidate[0]:
+            self.window.append((np.array(obs), np.array(actions), np.array(next_obs)))  # copies: buffers get reused
+            if len(self.window) == self.confirm_steps:
+                at, agent = self.candidate
+                ratios = self.gain_ratios(*(np.stack(part, 1) for part in zip(*self.window, strict=True)))
+                self.gain_ratio, self.candidate, self.window = round(float(ratios[agent]), 3), None, []
+                if self.gain_ratio < self.confirm_gain:
+                    self.crossed_at, self.crossed_by, self.crossed_score = at, agent, "effect"
+                else:  # the leg's torque still acts as it did: the crossing was the policy's, not the leg's
+                    self.rejected += 1
+                    self.restart()
 
     suspect = MoveDetector.suspect
 
     def forget(self, agent: int) -> None:
         MoveDetector.forget(self, agent)
-        self.spread_stat = [0.0] * self.n_agents
+        self.spread_stat, self.candidate, self.window = [0.0] * self.n_agents, None, []
 
     def restart(self) -> None:
-        """Both statistics back to 0 and no crossing (the offline probes, after each alarm they count)."""
+        """Both statistics back to 0, no crossing and no candidate (after a rejected candidate; the offline
+        probes, after each alarm they count)."""
         self.stat, self.spread_stat, self.crossed_at, self.crossed_by = [0.0] * self.n_agents, [0.0] * self.n_agents, None, None  # fmt: skip
+        self.candidate, self.window = None, []
 
     def state_dict(self) -> dict:
         fitted = self.model is not None
         return {"model": self.model.tolist() if fitted else None, "noise": self.noise.tolist() if fitted else None,
                 "mean": list(self.mean), "sd": list(self.sd), "stat": list(self.stat), "steps": self.steps,
                 "spread_mean": list(self.spread_mean), "spread_sd": list(self.spread_sd),
-                "spread_stat": list(self.spread_stat),
-                "crossed_at": self.crossed_at, "crossed_by": self.crossed_by, "ignored": list(self.ignored)}  # fmt: skip
+                "spread_stat": list(self.spread_stat), "candidate": self.candidate, "rejected": self.rejected,
+                "window": [[part.tolist() for part in step] for step in self.window], "gain_ratio": self.gain_ratio,
+                "crossed_at": self.crossed_at, "crossed_by": self.crossed_by, "crossed_score": self.crossed_score,
+                "ignored": list(self.ignored)}  # fmt: skip
 
     def load_state_dict(self, state: dict) -> None:
         fitted = state["model"] is not None
@@ -219,6 +274,11 @@ class DynamicsDetector:
         self.mean, self.sd, self.stat = list(state["mean"]), list(state["sd"]), list(state["stat"])
         self.spread_mean, self.spread_sd = list(state["spread_mean"]), list(state["spread_sd"])
         self.spread_stat = list(state["spread_stat"])
+        candidate = state.get("candidate")  # older checkpoints: none pending, none rejected
+        self.candidate = None if candidate is None else tuple(candidate)
+        self.window = [tuple(np.array(part) for part in step) for step in state.get("window", [])]
+        self.rejected, self.gain_ratio = state.get("rejected", 0), state.get("gain_ratio")
+        self.crossed_score = state.get("crossed_score")
         self.steps, self.crossed_at, self.crossed_by = state["steps"], state["crossed_at"], state["crossed_by"]
         self.ignored = list(state.get("ignored", []))
 
@@ -287,6 +347,8 @@ class Detector:
         if isinstance(self.moves, DynamicsDetector):
             spread = [round(s, 3) for s in self.moves.spread_stat]
             self.alarm |= {"spread_cusum": dict(zip(self.agents, spread, strict=True))}
+            self.alarm |= {"score": self.moves.crossed_score, "gain_ratio": self.moves.gain_ratio}
+            self.alarm |= {"rejected_crossings": self.moves.rejected}
         if isinstance(self.moves, MoveDetector):
             self.alarm |= {"unexplained_failures": dict(zip(self.agents, self.moves.failures, strict=True))}
             self.alarm |= {"clean_moves": dict(zip(self.agents, self.moves.attempts, strict=True))}

@@ -120,14 +120,14 @@ def test_a_script_with_detection_names_green_and_reacts_to_its_alarm(tmp_path):
     assert "episode 3" in proc.stdout and "green malfunctions" in proc.stdout
 
 
-def synthetic_legs(rng, gains, steps, failed=None, noisy=None):
+def synthetic_legs(rng, gains, steps, failed=None, noisy=None, factor=0.0):
     """Transitions (n, steps, .) of legs whose observation changes by the executed torque through `gains` plus
-    noise of std 0.1; leg `failed` executes zero, leg `noisy` its chosen torque plus N(0, 1)."""
+    noise of std 0.1; leg `failed` executes its chosen torque times `factor`, leg `noisy` plus N(0, 1)."""
     n, act_dim, obs_dim = gains.shape
     obs, actions = rng.normal(size=(n, steps, obs_dim)), rng.uniform(-1, 1, (n, steps, act_dim))
     executed = actions.copy()
     if failed is not None:
-        executed[failed] = 0.0
+        executed[failed] *= factor
     if noisy is not None:
         executed[noisy] += rng.normal(size=(steps, act_dim))
     change = np.einsum("nsk,nke->nse", executed, gains) + 0.1 * rng.normal(size=(n, steps, obs_dim))
@@ -148,10 +148,36 @@ def test_dynamics_detector_pins_the_leg_whose_torque_stopped_mattering():
     feed(detector, synthetic_legs(rng, gains, 600))
     assert detector.crossed_at is None and max(detector.stat) < 20  # healthy: no alarm in 500 active steps
     feed(detector, synthetic_legs(rng, gains, 50, failed=1))
-    assert detector.crossed_by == 1 and detector.crossed_at <= 610
-    restored = detection.DynamicsDetector(3, threshold=20.0)
+    assert detector.crossed_at is None and detector.candidate[1] == 1 and detector.candidate[0] <= 610
+    restored = detection.DynamicsDetector(3, threshold=20.0)  # a checkpoint while the candidate waits
     restored.load_state_dict(json.loads(json.dumps(detector.state_dict())))
     assert restored.state_dict() == detector.state_dict()
+    feed(detector, synthetic_legs(rng, gains, detection.CONFIRM_STEPS, failed=1))  # the refit: its gain is gone
+    assert detector.crossed_by == 1 and detector.crossed_at == restored.candidate[0]
+    assert abs(detector.gain_ratio) < 0.05 and detector.rejected == 0
+
+
+def test_an_effect_crossing_stands_only_if_the_refitted_torque_gain_fell():
+    """A leg that keeps 60% of its torque drifts the effect CUSUM over h, but the refit on the next
+    CONFIRM_STEPS steps finds its gain at 0.6 of the others' (>= CONFIRM_GAIN): rejected, both statistics
+    restart. A leg that keeps 10% is confirmed with a ratio of about 0.1. With confirm_steps=0 the first
+    crossing is the alarm, as before confirmation existed."""
+    rng = np.random.default_rng(2)
+    gains = rng.normal(size=(4, 2, 5))
+    healthy = synthetic_legs(rng, gains, 3000)
+    detector = detection.DynamicsDetector(4, threshold=20.0)
+    detector.fit(*healthy)
+    feed(detector, synthetic_legs(rng, gains, 300, failed=2, factor=0.6))
+    assert detector.candidate is not None and detector.candidate[1] == 2
+    feed(detector, synthetic_legs(rng, gains, detection.CONFIRM_STEPS, failed=2, factor=0.6))
+    assert detector.crossed_at is None and detector.rejected >= 1 and 0.5 < detector.gain_ratio < 0.7
+    detector.restart()
+    feed(detector, synthetic_legs(rng, gains, 300 + detection.CONFIRM_STEPS, failed=2, factor=0.1))
+    assert detector.crossed_by == 2 and 0.05 < detector.gain_ratio < 0.15
+    at_once = detection.DynamicsDetector(4, threshold=20.0, confirm_steps=0)
+    at_once.fit(*healthy)
+    feed(at_once, synthetic_legs(rng, gains, 300, failed=2, factor=0.6))
+    assert at_once.crossed_by == 2 and at_once.candidate is None
 
 
 def test_dynamics_detector_finds_a_noisy_torque_by_its_spread():
@@ -335,6 +361,7 @@ def small_fit(monkeypatch):
     monkeypatch.setattr(detection, "FIT_WINDOW", 150)
     monkeypatch.setattr(detection, "FIT_MARGIN", 20)
     monkeypatch.setattr(detection, "REFIT_EVERY", 2)
+    monkeypatch.setattr(detection, "CONFIRM_STEPS", 30)
 
 
 @pytest.mark.parametrize("script", ["iqf_mqf_ca.py", "maddpg.py"])

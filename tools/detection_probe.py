@@ -7,7 +7,9 @@ policy: the checkpoint's greedy policy (an iqf_mqf_ca.py malfunction.pt, model.p
 its training exploration noise; the detector is fitted as the scripts fit it, on the checkpoint's replay (the
 FIT_WINDOW transitions ending FIT_MARGIN steps before its end); then --healthy-episodes healthy episodes count
 false alarms, and for each leg mode --failure-episodes episodes with --agent's leg failed give the steps to
-the first alarm and the agent it names (the statistics restart for each mode).
+the first alarm and the agent it names (the statistics restart for each mode). An effect crossing becomes an
+alarm only once the --confirm-steps steps after it confirm it (detection.py), so an alarm's step and the step
+its score crossed are both given; --confirm-steps 0 probes the detector as it was before confirmation.
 replay: the scripts' refit protocol (a refit every REFIT_EVERY episodes, taken as REFIT_EVERY x
 max_episode_steps steps) replayed over a checkpoint's replay memory that spans the failure at --failure-step
 (the global step of the run's "before" test row): false alarms before it, the first alarm after it; without
@@ -61,20 +63,21 @@ def chronological(memory: dict) -> dict[str, np.ndarray]:
     return {k: memory[k].numpy()[:, order] for k in ("obs", "actions", "next_obs")}
 
 
-def cusum_alarms(detector: detection.DynamicsDetector, obs, actions, next_obs) -> list[tuple[int, int, str]]:
-    """Feed transitions (n_agents, T, .) one by one; every crossing is an alarm (step, agent, the statistic
-    that crossed: effect or spread), then both statistics restart."""
-    alarms = []
+def cusum_alarms(detector: detection.DynamicsDetector, obs, actions, next_obs) -> list[tuple[int, int, str, int]]:
+    """Feed transitions (n_agents, T, .) one by one; every alarm (a spread crossing, or an effect crossing once
+    confirmed) is (the step it fires at, agent, the score that crossed: effect or spread, the step the score
+    crossed), and then both statistics restart."""
+    alarms, first = [], detector.steps
     for t in range(obs.shape[1]):
         detector.step(obs[:, t], actions[:, t], next_obs[:, t])
         if detector.crossed_at is not None:
-            i = detector.crossed_by
-            alarms.append((t, i, "effect" if detector.stat[i] > detector.threshold else "spread"))
+            alarms.append((t, detector.crossed_by, detector.crossed_score, detector.crossed_at - first - 1))
             detector.restart()
     return alarms
 
 
-def probe_policy(saved: dict, healthy_episodes: int, failure_episodes: int, agent: str, threshold: float) -> dict:
+def probe_policy(saved: dict, healthy_episodes: int, failure_episodes: int, agent: str, threshold: float,
+                 confirm_steps: int | None = None) -> dict:  # fmt: skip
     fields = {f.name for f in dataclasses.fields(qf_script.Args)}
     args = qf_script.Args(**{k: v for k, v in saved["args"].items() if k in fields})
     env = qf_script.make_env(args)
@@ -82,7 +85,7 @@ def probe_policy(saved: dict, healthy_episodes: int, failure_episodes: int, agen
     qf = qf_script.StackedQFunctionals(env.n_agents, env.obs_dim, basis.n_features, args.hidden_size)
     qf.load_state_dict(saved["nets"]["qf"])
     rng, generator = np.random.default_rng(args.seed), torch.Generator().manual_seed(args.seed)
-    detector = detection.DynamicsDetector(env.n_agents, threshold)
+    detector = detection.DynamicsDetector(env.n_agents, threshold, confirm_steps=confirm_steps)
     replay = chronological(saved["memory"])
     end = replay["obs"].shape[1] - detection.FIT_MARGIN
     detector.fit(*(replay[k][:, end - detection.FIT_WINDOW : end] for k in ("obs", "actions", "next_obs")))
@@ -108,22 +111,26 @@ def probe_policy(saved: dict, healthy_episodes: int, failure_episodes: int, agen
         return [np.stack(part, 1) for part in steps]
 
     healthy = play(healthy_episodes, 10_000)
-    out = {"seed": args.seed, "threshold": threshold, "agent": agent, "healthy_steps": healthy[0].shape[1]}
-    out["healthy_alarms"] = cusum_alarms(detector, *healthy)
+    out = {"seed": args.seed, "threshold": threshold, "confirm_steps": detector.confirm_steps, "agent": agent}
+    out |= {"healthy_steps": healthy[0].shape[1], "healthy_alarms": cusum_alarms(detector, *healthy)}
+    out["healthy_rejected"] = detector.rejected
     for key, mode, strength in MODES:
         detector.restart()
+        rejected = detector.rejected
         env.set_malfunction(agent, mode, strength=strength)
         failed = play(failure_episodes, 20_000)
         env.set_malfunction(None)
         alarms = cusum_alarms(detector, *failed)
         first = alarms[0] if alarms else None
         out[key] = {"steps": failed[0].shape[1], "first_alarm_step": first and first[0] + 1,
-                     "named": first and env.agents[first[1]], "by": first and first[2], "alarms": len(alarms)}  # fmt: skip
+                    "crossed_step": first and first[3] + 1, "named": first and env.agents[first[1]],
+                    "by": first and first[2], "gain_ratio": first and detector.gain_ratio, "alarms": len(alarms),
+                    "rejected": detector.rejected - rejected}  # fmt: skip
     env.close()
     return out
 
 
-def probe_replay(saved: dict, failure_step: int | None, threshold: float) -> dict:
+def probe_replay(saved: dict, failure_step: int | None, threshold: float, confirm_steps: int | None = None) -> dict:
     replay = chronological(saved["memory"])
     total = replay["obs"].shape[1]
     first_step = saved["loop"]["global_step"] - total  # the global step of the oldest transition
@@ -135,16 +142,17 @@ def probe_replay(saved: dict, failure_step: int | None, threshold: float) -> dic
     if not needed <= failure < total + (failure_step is None):
         raise ValueError(f"--failure-step {failure_step} is not inside the replay (steps {first_step + needed} to "
                          f"{first_step + total - 1} can be probed)")  # fmt: skip
-    detector = detection.DynamicsDetector(replay["obs"].shape[0], threshold)
+    detector = detection.DynamicsDetector(replay["obs"].shape[0], threshold, confirm_steps=confirm_steps)
     alarms = []
     for start in range(needed, total, every):
         fit = slice(start - needed, start - detection.FIT_MARGIN)
         detector.fit(*(replay[k][:, fit] for k in ("obs", "actions", "next_obs")))
         chunk = slice(start, min(start + every, total))
         chunk_alarms = cusum_alarms(detector, *(replay[k][:, chunk] for k in ("obs", "actions", "next_obs")))
-        alarms += [(start + t - failure, a, by) for t, a, by in chunk_alarms]
+        alarms += [(start + t - failure, a, by) for t, a, by, _ in chunk_alarms]
     before, after = [a for a in alarms if a[0] < 0], [a for a in alarms if a[0] >= 0]
-    out = {"threshold": threshold, "healthy_steps": failure - needed, "first_healthy_step": first_step + needed}
+    out = {"threshold": threshold, "confirm_steps": detector.confirm_steps, "healthy_steps": failure - needed}
+    out |= {"first_healthy_step": first_step + needed, "rejected_crossings": detector.rejected}
     out["false_alarms"] = len(before)
     out["false_alarms_by_agent"] = np.bincount([a[1] for a in before], minlength=replay["obs"].shape[0]).tolist()
     out["false_alarms_by_statistic"] = {by: sum(a[2] == by for a in before) for by in ("effect", "spread")}
@@ -160,20 +168,23 @@ def main() -> None:
     parser.add_argument("path", help="an iqf_mqf_ca.py malfunction.pt or checkpoint.pt")
     parser.add_argument("--threshold", type=float, default=20.0, help="the CUSUM threshold h (the scripts' 20)")
     parser.add_argument("--healthy-episodes", type=int, default=40, help="policy: healthy episodes")
-    parser.add_argument("--failure-episodes", type=int, default=5, help="policy: episodes per leg mode")
+    parser.add_argument("--failure-episodes", type=int, default=20, help="policy: episodes per leg mode")
     parser.add_argument("--agent", default="agent_1", help="policy: the leg that fails")
     parser.add_argument("--failure-step", type=int, help="replay: the global step at which the leg failed (none: "
                         "the whole replay is healthy, as in a malfunction.pt, and only false alarms are counted)")  # fmt: skip
+    parser.add_argument("--confirm-steps", type=int, default=detection.CONFIRM_STEPS,
+                        help="steps after an effect crossing that confirm it (0: every crossing is an alarm)")  # fmt: skip
     parser.add_argument("--out", help="also write the numbers to this JSON file")
     cli = parser.parse_args()
     try:
-        if cli.threshold <= 0 or min(cli.healthy_episodes, cli.failure_episodes) < 1:
-            raise ValueError("--threshold must be > 0 and the episode counts >= 1")
+        if cli.threshold <= 0 or min(cli.healthy_episodes, cli.failure_episodes) < 1 or cli.confirm_steps < 0:
+            raise ValueError("--threshold must be > 0, the episode counts >= 1 and --confirm-steps >= 0")
         saved = load(cli.path)
         if cli.kind == "policy":
-            result = probe_policy(saved, cli.healthy_episodes, cli.failure_episodes, cli.agent, cli.threshold)
+            result = probe_policy(saved, cli.healthy_episodes, cli.failure_episodes, cli.agent, cli.threshold,
+                                  cli.confirm_steps)  # fmt: skip
         else:
-            result = probe_replay(saved, cli.failure_step, cli.threshold)
+            result = probe_replay(saved, cli.failure_step, cli.threshold, cli.confirm_steps)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
