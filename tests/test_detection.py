@@ -436,6 +436,7 @@ def test_the_detection_probe_reads_real_checkpoints_and_refuses_others(monkeypat
     policy = detection_probe.probe_policy(point, healthy_episodes=2, failure_episodes=2, agent="agent_1", threshold=20)
     assert policy["healthy_steps"] > 0 and set(policy) >= {"zero", "weak", "noisy", "reversed", "lock"}
     assert policy["zero"]["named"] in (None, "agent_1") and policy["zero"]["steps"] > 0
+    assert len(policy["zero"]["gain_ratios"]) == 4 and "agent_1" in policy["healthy_gain_ratios"]
     failure = json.loads((tmp_path / "runs" / "r" / "summary.json").read_text())["before"]["global_step"]
     replay = detection_probe.probe_replay(detection_probe.load("runs/r/checkpoint.pt"), failure, threshold=20)
     assert replay["healthy_steps"] == failure - 170 and isinstance(replay["false_alarms"], int)

@@ -114,6 +114,9 @@ def probe_policy(saved: dict, healthy_episodes: int, failure_episodes: int, agen
     out = {"seed": args.seed, "threshold": threshold, "confirm_steps": detector.confirm_steps, "agent": agent}
     out |= {"healthy_steps": healthy[0].shape[1], "healthy_alarms": cusum_alarms(detector, *healthy)}
     out["healthy_rejected"] = detector.rejected
+    window = min(healthy[0].shape[1], max(detector.confirm_steps, 300))
+    ratios = detector.gain_ratios(*(part[:, :window] for part in healthy))
+    out["healthy_gain_ratios"] = dict(zip(env.agents, np.round(ratios, 3).tolist(), strict=True))
     for key, mode, strength in MODES:
         detector.restart()
         rejected = detector.rejected
@@ -126,6 +129,10 @@ def probe_policy(saved: dict, healthy_episodes: int, failure_episodes: int, agen
                     "crossed_step": first and first[3] + 1, "named": first and env.agents[first[1]],
                     "by": first and first[2], "gain_ratio": first and detector.gain_ratio, "alarms": len(alarms),
                     "rejected": detector.rejected - rejected}  # fmt: skip
+        # every leg's torque gain refitted on the mode's first steps, relative to the others' (the confirmation)
+        window = min(failed[0].shape[1], max(detector.confirm_steps, 300))
+        ratios = detector.gain_ratios(*(part[:, :window] for part in failed))
+        out[key]["gain_ratios"] = dict(zip(env.agents, np.round(ratios, 3).tolist(), strict=True))
     env.close()
     return out
 
