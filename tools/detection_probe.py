@@ -63,13 +63,17 @@ def chronological(memory: dict) -> dict[str, np.ndarray]:
     return {k: memory[k].numpy()[:, order] for k in ("obs", "actions", "next_obs")}
 
 
-def cusum_alarms(detector: detection.DynamicsDetector, obs, actions, next_obs) -> list[tuple[int, int, str, int]]:
+def cusum_alarms(detector: detection.DynamicsDetector, obs, actions, next_obs, rejections: list | None = None):
     """Feed transitions (n_agents, T, .) one by one; every alarm (a spread crossing, or an effect crossing once
     confirmed) is (the step it fires at, agent, the score that crossed: effect or spread, the step the score
-    crossed), and then both statistics restart."""
+    crossed), and then both statistics restart. Each rejected candidate appends (step, agent, its gain ratio)
+    to `rejections`."""
     alarms, first = [], detector.steps
     for t in range(obs.shape[1]):
+        candidate, rejected = detector.candidate, detector.rejected
         detector.step(obs[:, t], actions[:, t], next_obs[:, t])
+        if detector.rejected > rejected and rejections is not None:
+            rejections.append((t, candidate[1], detector.gain_ratio))
         if detector.crossed_at is not None:
             alarms.append((t, detector.crossed_by, detector.crossed_score, detector.crossed_at - first - 1))
             detector.restart()
@@ -150,12 +154,15 @@ def probe_replay(saved: dict, failure_step: int | None, threshold: float, confir
         raise ValueError(f"--failure-step {failure_step} is not inside the replay (steps {first_step + needed} to "
                          f"{first_step + total - 1} can be probed)")  # fmt: skip
     detector = detection.DynamicsDetector(replay["obs"].shape[0], threshold, confirm_steps=confirm_steps)
-    alarms = []
+    alarms, rejections = [], []
     for start in range(needed, total, every):
         fit = slice(start - needed, start - detection.FIT_MARGIN)
         detector.fit(*(replay[k][:, fit] for k in ("obs", "actions", "next_obs")))
         chunk = slice(start, min(start + every, total))
-        chunk_alarms = cusum_alarms(detector, *(replay[k][:, chunk] for k in ("obs", "actions", "next_obs")))
+        chunk_rejections = []
+        chunk_alarms = cusum_alarms(detector, *(replay[k][:, chunk] for k in ("obs", "actions", "next_obs")),
+                                    rejections=chunk_rejections)  # fmt: skip
+        rejections += [(first_step + start + t, a, ratio) for t, a, ratio in chunk_rejections]
         alarms += [(start + t - failure, a, by) for t, a, by, _ in chunk_alarms]
     before, after = [a for a in alarms if a[0] < 0], [a for a in alarms if a[0] >= 0]
     out = {"threshold": threshold, "confirm_steps": detector.confirm_steps, "healthy_steps": failure - needed}
@@ -166,6 +173,7 @@ def probe_replay(saved: dict, failure_step: int | None, threshold: float, confir
     out["false_alarm_steps"] = [first_step + failure + a[0] for a in before]  # global steps
     out["first_false_alarms"] = before[:5]
     out["first_alarm_after_failure"] = after[0] if after else None
+    out["rejected"] = rejections  # (global step, agent, gain ratio) of each candidate the confirmation refused
     return out
 
 
