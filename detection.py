@@ -31,14 +31,15 @@ Two signals:
   along the torques' directions, q = min_n of |e|^2 - |e - n B|^2 (B the action's rows of the model, n a
   torque error), which grows by |n B|^2. log q, standardized and median-subtracted in the same way, feeds a
   second CUSUM with the same k and h ("spread"); whichever of the two crosses first names the agent.
-  An effect crossing is a candidate until it is confirmed: the model is refitted on the CONFIRM_STEPS
-  transitions that follow it, and the alarm stands if the candidate leg's torque gain there, g = <B', B> /
-  |B|^2 (B the healthy fit's torque rows, B' the refit's, in the healthy error's metric), is below
-  CONFIRM_GAIN times the median gain of the other watched legs: a failed torque (zero, weak, locked,
-  reversed) has lost its effect on the leg's motion, while a policy that moves into states the healthy
-  model never saw (a collapsing gait while the team learns) changes every leg's fit alike. A rejected
-  candidate restarts both statistics. A spread crossing needs no confirmation (a scattered torque lowers
-  the gain no more than such a policy change does).
+  A crossing is a candidate until the CONFIRM_STEPS transitions that follow it confirm it, refitted: a policy
+  that moves into states the healthy model never saw (a collapsing gait while the team learns) makes a
+  healthy leg's statistics cross as a failed one's would, but a model refitted on those states fits it
+  again, and a failed leg's it does not. An effect candidate stands if the leg's torque gain in the refit,
+  g = <B', B> / |B|^2 (B the healthy fit's torque rows, B' the refit's, in the healthy error's metric), is
+  below CONFIRM_GAIN times the median gain of the other watched legs (a zero, weak, locked or reversed
+  torque has lost its effect); a spread candidate if the refit's error along the torques' directions, mean
+  log q standardized as the score is, exceeds the other legs' median by CONFIRM_SPREAD (no refit explains
+  a torque's noise). A rejected candidate restarts both statistics.
 * team return (``ReturnDetector``): a one-sided CUSUM of the episodic team return's standardized drop
   below its running mean, in units of its running mean absolute deviation (exponential averages) and capped
   at 3, S <- max(0, S + min((mean - R) / spread, 3) - k). It times a drop; the agent it names is the one
@@ -57,9 +58,10 @@ DETECTIONS = ("oracle", "behaviour", "return")
 # end FIT_MARGIN steps ago: a failure younger than the margin is never learned as the healthy relation
 # [chosen offline on seed 2's replay and policy: docs/detection.md].
 FIT_WINDOW, FIT_MARGIN, REFIT_EVERY = 10_000, 2_000, 50
-# An effect crossing is confirmed on the CONFIRM_STEPS steps after it when the leg's refitted torque gain is
-# below CONFIRM_GAIN of the other legs' [chosen on seed 2's replay and policy, max target: docs/detection.md].
-CONFIRM_STEPS, CONFIRM_GAIN = 1_000, 0.4
+# A crossing is confirmed on the CONFIRM_STEPS steps after it: an effect one when the leg's refitted torque
+# gain is below CONFIRM_GAIN of the other legs', a spread one when the refit's error along its torques is
+# CONFIRM_SPREAD above theirs [chosen on seed 2's replay and policy, max target: docs/detection.md].
+CONFIRM_STEPS, CONFIRM_GAIN, CONFIRM_SPREAD = 1_000, 0.4, 0.6
 
 
 class MoveDetector:
@@ -133,12 +135,13 @@ class DynamicsDetector:
     ("spread": the executed torque scatters around the chosen one). See the module docstring."""
 
     def __init__(self, n_agents: int, threshold: float, slack: float = 0.5, ridge: float = 1e-2,
-                 confirm_steps: int | None = None, confirm_gain: float | None = None):  # fmt: skip
-        """confirm_steps, confirm_gain: None reads CONFIRM_STEPS, CONFIRM_GAIN; confirm_steps 0 confirms
-        every crossing at once."""
+                 confirm_steps: int | None = None, confirm_gain: float | None = None,
+                 confirm_spread: float | None = None):  # fmt: skip
+        """confirm_*: None reads the module's CONFIRM_*; confirm_steps 0 makes every crossing an alarm at once."""
         self.n_agents, self.threshold, self.slack, self.ridge = n_agents, threshold, slack, ridge
         self.confirm_steps = CONFIRM_STEPS if confirm_steps is None else confirm_steps
         self.confirm_gain = CONFIRM_GAIN if confirm_gain is None else confirm_gain
+        self.confirm_spread = CONFIRM_SPREAD if confirm_spread is None else confirm_spread
         self.model = None  # (n_agents, obs_dim + act_dim + 1, obs_dim), set by fit()
         self.noise = None  # (n_agents, obs_dim): the model's error variance per observation entry
         self.mean, self.sd = [0.0] * n_agents, [1.0] * n_agents  # z's level on the fit's own transitions
@@ -146,8 +149,8 @@ class DynamicsDetector:
         self.stat, self.spread_stat, self.steps = [0.0] * n_agents, [0.0] * n_agents, 0
         self.crossed_at, self.crossed_by, self.crossed_score = None, None, None  # the score: effect or spread
         self.ignored: list[int] = []  # agents already named: no longer watched
-        self.candidate, self.window = None, []  # an effect crossing (step, agent) and the steps after it
-        self.rejected, self.gain_ratio = 0, None  # candidates refused so far; the last confirmation's ratio
+        self.candidate, self.window = None, []  # a crossing (step, agent, score) and the steps after it
+        self.rejected, self.confirmation = 0, None  # candidates refused so far; the last refit's evidence
 
     def _scaled(self, obs, actions, next_obs):
         """u, the chosen action's predicted effect, and e, the full model's error, both in units of the error's
@@ -191,18 +194,30 @@ class DynamicsDetector:
         model = np.linalg.solve(gram, np.einsum("and,ane->ade", x, change))
         return model, (change - np.einsum("and,ade->ane", x, model)).var(1) + 1e-6
 
-    def gain_ratios(self, obs, actions, next_obs) -> np.ndarray:
-        """Refit on these transitions (n_agents, N, .); per agent its torque gain g_i = <B'_i, B_i> / |B_i|^2
-        (B the fitted model's torque rows, B' the refit's, in the fitted error's metric) over the median
-        gain of the other watched agents: about 1 for a healthy leg, about f for a torque weakened to f, 0
-        for a zero or locked one, negative for a reversed one."""
+    def refit_evidence(self, obs, actions, next_obs) -> tuple[np.ndarray, np.ndarray]:
+        """Refit on these transitions (n_agents, N, .); per agent, against the other watched agents' median:
+        gain ratio: the torque gain g_i = <B'_i, B_i> / |B_i|^2 (B the fitted model's torque rows, B' the
+            refit's, in the fitted error's metric) over theirs: about 1 for a healthy leg, about f for a
+            torque weakened to f, 0 for a zero or locked one, negative for a reversed one;
+        spread shift: the refit's error along B, mean log q standardized as the spread score is (see
+            scores_and_spreads), minus theirs: about 0 unless the executed torque scatters."""
         act_dim, scale = actions.shape[-1], 1.0 / np.sqrt(self.noise)[:, None]
-        old = self.model[:, -act_dim - 1 : -1] * scale
-        new = self._ridge(obs, actions, next_obs)[0][:, -act_dim - 1 : -1] * scale
-        gain = (old * new).sum((1, 2)) / (old * old).sum((1, 2))
+        old, refit = self.model[:, -act_dim - 1 : -1] * scale, self._ridge(obs, actions, next_obs)[0]
+        gain = (old * refit[:, -act_dim - 1 : -1] * scale).sum((1, 2)) / (old * old).sum((1, 2))
+        x = np.concatenate([obs, actions, np.ones(obs.shape[:-1] + (1,))], -1).astype(np.float64)
+        error = ((next_obs - obs) - np.einsum("and,ade->ane", x, refit)) * scale
+        projected = np.einsum("ane,ade->and", error, old)
+        inverse = np.linalg.inv(np.einsum("ade,afe->adf", old, old))
+        log_q = np.log(np.einsum("and,adf,anf->an", projected, inverse, projected) + 1e-9)
+        shift = (log_q.mean(1) - np.array(self.spread_mean)) / np.array(self.spread_sd)
         watched = [i for i in range(self.n_agents) if i not in self.ignored]
-        others = [np.median([gain[j] for j in watched if j != i] or [1.0]) for i in range(self.n_agents)]
-        return gain / np.array(others)
+
+        def others(values, default):
+            return np.array(
+                [np.median([values[j] for j in watched if j != i] or [default]) for i in range(len(values))]
+            )
+
+        return gain / others(gain, 1.0), shift - others(shift, 0.0)
 
     def fit(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> None:
         """Ridge regression per agent on healthy transitions (n_agents, N, .), and z's and log q's level on
@@ -228,20 +243,21 @@ class DynamicsDetector:
             for i in watched:
                 stat[i] = max(0.0, stat[i] + float(standard[i]) - common - self.slack)
                 if self.crossed_at is None and self.candidate is None and stat[i] > self.threshold:
-                    if stat is self.stat and self.confirm_steps:
-                        self.candidate = (self.steps, i)  # the effect score: confirmed on the steps to come
+                    score = "effect" if stat is self.stat else "spread"
+                    if self.confirm_steps:
+                        self.candidate = (self.steps, i, score)  # confirmed (or not) on the steps to come
                     else:
-                        self.crossed_at, self.crossed_by, self.gain_ratio = self.steps, i, None
-                        self.crossed_score = "effect" if stat is self.stat else "spread"
+                        self.crossed_at, self.crossed_by, self.crossed_score = self.steps, i, score
         if self.candidate is not None and self.steps > self.candidate[0]:
             self.window.append((np.array(obs), np.array(actions), np.array(next_obs)))  # copies: buffers get reused
             if len(self.window) == self.confirm_steps:
-                at, agent = self.candidate
-                ratios = self.gain_ratios(*(np.stack(part, 1) for part in zip(*self.window, strict=True)))
-                self.gain_ratio, self.candidate, self.window = round(float(ratios[agent]), 3), None, []
-                if self.gain_ratio < self.confirm_gain:
-                    self.crossed_at, self.crossed_by, self.crossed_score = at, agent, "effect"
-                else:  # the leg's torque still acts as it did: the crossing was the policy's, not the leg's
+                at, agent, score = self.candidate
+                gain, shift = self.refit_evidence(*(np.stack(part, 1) for part in zip(*self.window, strict=True)))
+                value = float((gain if score == "effect" else shift)[agent])
+                self.confirmation, self.candidate, self.window = round(value, 3), None, []
+                if value < self.confirm_gain if score == "effect" else value > self.confirm_spread:
+                    self.crossed_at, self.crossed_by, self.crossed_score = at, agent, score
+                else:  # refitted on the new states the leg moves as its torques say: the policy's change, not the leg's
                     self.rejected += 1
                     self.restart()
 
@@ -263,7 +279,8 @@ class DynamicsDetector:
                 "mean": list(self.mean), "sd": list(self.sd), "stat": list(self.stat), "steps": self.steps,
                 "spread_mean": list(self.spread_mean), "spread_sd": list(self.spread_sd),
                 "spread_stat": list(self.spread_stat), "candidate": self.candidate, "rejected": self.rejected,
-                "window": [[part.tolist() for part in step] for step in self.window], "gain_ratio": self.gain_ratio,
+                "window": [[part.tolist() for part in step] for step in self.window],
+                "confirmation": self.confirmation,
                 "crossed_at": self.crossed_at, "crossed_by": self.crossed_by, "crossed_score": self.crossed_score,
                 "ignored": list(self.ignored)}  # fmt: skip
 
@@ -277,7 +294,7 @@ class DynamicsDetector:
         candidate = state.get("candidate")  # older checkpoints: none pending, none rejected
         self.candidate = None if candidate is None else tuple(candidate)
         self.window = [tuple(np.array(part) for part in step) for step in state.get("window", [])]
-        self.rejected, self.gain_ratio = state.get("rejected", 0), state.get("gain_ratio")
+        self.rejected, self.confirmation = state.get("rejected", 0), state.get("confirmation")
         self.crossed_score = state.get("crossed_score")
         self.steps, self.crossed_at, self.crossed_by = state["steps"], state["crossed_at"], state["crossed_by"]
         self.ignored = list(state.get("ignored", []))
@@ -347,7 +364,7 @@ class Detector:
         if isinstance(self.moves, DynamicsDetector):
             spread = [round(s, 3) for s in self.moves.spread_stat]
             self.alarm |= {"spread_cusum": dict(zip(self.agents, spread, strict=True))}
-            self.alarm |= {"score": self.moves.crossed_score, "gain_ratio": self.moves.gain_ratio}
+            self.alarm |= {"score": self.moves.crossed_score, "confirmation": self.moves.confirmation}
             self.alarm |= {"rejected_crossings": self.moves.rejected}
         if isinstance(self.moves, MoveDetector):
             self.alarm |= {"unexplained_failures": dict(zip(self.agents, self.moves.failures, strict=True))}

@@ -154,7 +154,23 @@ def test_dynamics_detector_pins_the_leg_whose_torque_stopped_mattering():
     assert restored.state_dict() == detector.state_dict()
     feed(detector, synthetic_legs(rng, gains, detection.CONFIRM_STEPS, failed=1))  # the refit: its gain is gone
     assert detector.crossed_by == 1 and detector.crossed_at == restored.candidate[0]
-    assert abs(detector.gain_ratio) < 0.05 and detector.rejected == 0
+    assert abs(detector.confirmation) < 0.05 and detector.rejected == 0
+
+
+def test_a_spread_crossing_that_a_refit_explains_is_rejected():
+    """A leg whose torque suddenly acts 1.5x as strongly (its model outdated, the leg healthy): the error
+    0.5 u lies along the torques' directions, so the spread CUSUM crosses (the effect score falls instead),
+    but a refit on the next CONFIRM_STEPS steps explains it and the candidate is rejected."""
+    rng = np.random.default_rng(3)
+    gains = rng.normal(size=(4, 2, 5))
+    detector = detection.DynamicsDetector(4, threshold=20.0)
+    detector.fit(*synthetic_legs(rng, gains, 3000))
+    stronger = gains.copy()
+    stronger[0] *= 1.5
+    feed(detector, synthetic_legs(rng, stronger, 100))
+    assert detector.candidate is not None and detector.candidate[1:] == (0, "spread")
+    feed(detector, synthetic_legs(rng, stronger, detection.CONFIRM_STEPS))
+    assert detector.crossed_at is None and detector.rejected == 1 and detector.confirmation < detection.CONFIRM_SPREAD
 
 
 def test_an_effect_crossing_stands_only_if_the_refitted_torque_gain_fell():
@@ -170,10 +186,10 @@ def test_an_effect_crossing_stands_only_if_the_refitted_torque_gain_fell():
     feed(detector, synthetic_legs(rng, gains, 300, failed=2, factor=0.6))
     assert detector.candidate is not None and detector.candidate[1] == 2
     feed(detector, synthetic_legs(rng, gains, detection.CONFIRM_STEPS, failed=2, factor=0.6))
-    assert detector.crossed_at is None and detector.rejected >= 1 and 0.5 < detector.gain_ratio < 0.7
+    assert detector.crossed_at is None and detector.rejected >= 1 and 0.5 < detector.confirmation < 0.7
     detector.restart()
     feed(detector, synthetic_legs(rng, gains, 300 + detection.CONFIRM_STEPS, failed=2, factor=0.1))
-    assert detector.crossed_by == 2 and 0.05 < detector.gain_ratio < 0.15
+    assert detector.crossed_by == 2 and 0.05 < detector.confirmation < 0.15
     at_once = detection.DynamicsDetector(4, threshold=20.0, confirm_steps=0)
     at_once.fit(*healthy)
     feed(at_once, synthetic_legs(rng, gains, 300, failed=2, factor=0.6))
@@ -194,7 +210,11 @@ def test_dynamics_detector_finds_a_noisy_torque_by_its_spread():
     feed(detector, synthetic_legs(rng, gains, 1000))
     assert detector.crossed_at is None and max(detector.spread_stat) < 20  # healthy: no alarm in 1000 steps
     feed(detector, synthetic_legs(rng, gains, 30, noisy=2))
-    assert detector.crossed_by == 2 and detector.crossed_at <= 1010 and detector.stat[2] < 20
+    assert detector.candidate[1:] == (2, "spread") and detector.candidate[0] <= 1010 and detector.stat[2] < 20
+    crossed = detector.candidate[0]
+    feed(detector, synthetic_legs(rng, gains, detection.CONFIRM_STEPS, noisy=2))  # no refit explains the noise
+    assert detector.crossed_by == 2 and detector.crossed_at == crossed and detector.crossed_score == "spread"
+    assert detector.confirmation > detection.CONFIRM_SPREAD
     obs, actions = np.zeros((n, 1, obs_dim)), np.zeros((n, 1, act_dim))
     torque_error = np.array([0.3, -0.2])
     model_b = detector.model[:, obs_dim : obs_dim + act_dim]  # the fitted gains
@@ -436,7 +456,7 @@ def test_the_detection_probe_reads_real_checkpoints_and_refuses_others(monkeypat
     policy = detection_probe.probe_policy(point, healthy_episodes=2, failure_episodes=2, agent="agent_1", threshold=20)
     assert policy["healthy_steps"] > 0 and set(policy) >= {"zero", "weak", "noisy", "reversed", "lock"}
     assert policy["zero"]["named"] in (None, "agent_1") and policy["zero"]["steps"] > 0
-    assert len(policy["zero"]["gain_ratios"]) == 4 and "agent_1" in policy["healthy_gain_ratios"]
+    assert len(policy["zero"]["refit"]["gain_ratio"]) == 4 and "agent_1" in policy["healthy_refit"]["spread_shift"]
     failure = json.loads((tmp_path / "runs" / "r" / "summary.json").read_text())["before"]["global_step"]
     replay = detection_probe.probe_replay(detection_probe.load("runs/r/checkpoint.pt"), failure, threshold=20)
     assert replay["healthy_steps"] == failure - 170 and isinstance(replay["false_alarms"], int)

@@ -66,18 +66,27 @@ def chronological(memory: dict) -> dict[str, np.ndarray]:
 def cusum_alarms(detector: detection.DynamicsDetector, obs, actions, next_obs, rejections: list | None = None):
     """Feed transitions (n_agents, T, .) one by one; every alarm (a spread crossing, or an effect crossing once
     confirmed) is (the step it fires at, agent, the score that crossed: effect or spread, the step the score
-    crossed), and then both statistics restart. Each rejected candidate appends (step, agent, its gain ratio)
-    to `rejections`."""
+    crossed), and then both statistics restart. Each rejected candidate appends (step, agent, score, the refit's
+    evidence: gain ratio or spread shift) to `rejections`."""
     alarms, first = [], detector.steps
     for t in range(obs.shape[1]):
         candidate, rejected = detector.candidate, detector.rejected
         detector.step(obs[:, t], actions[:, t], next_obs[:, t])
         if detector.rejected > rejected and rejections is not None:
-            rejections.append((t, candidate[1], detector.gain_ratio))
+            rejections.append((t, candidate[1], candidate[2], detector.confirmation))
         if detector.crossed_at is not None:
             alarms.append((t, detector.crossed_by, detector.crossed_score, detector.crossed_at - first - 1))
             detector.restart()
     return alarms
+
+
+def refit_evidence(detector: detection.DynamicsDetector, agents: list[str], steps) -> dict:
+    """What a confirmation would see in the first CONFIRM_STEPS (at least 300) of these steps: every leg's gain
+    ratio and spread shift (detection.DynamicsDetector.refit_evidence)."""
+    window = min(steps[0].shape[1], max(detector.confirm_steps, 300))
+    gain, shift = detector.refit_evidence(*(part[:, :window] for part in steps))
+    return {"steps": window, "gain_ratio": dict(zip(agents, np.round(gain, 3).tolist(), strict=True)),
+            "spread_shift": dict(zip(agents, np.round(shift, 3).tolist(), strict=True))}  # fmt: skip
 
 
 def probe_policy(saved: dict, healthy_episodes: int, failure_episodes: int, agent: str, threshold: float,
@@ -118,9 +127,7 @@ def probe_policy(saved: dict, healthy_episodes: int, failure_episodes: int, agen
     out = {"seed": args.seed, "threshold": threshold, "confirm_steps": detector.confirm_steps, "agent": agent}
     out |= {"healthy_steps": healthy[0].shape[1], "healthy_alarms": cusum_alarms(detector, *healthy)}
     out["healthy_rejected"] = detector.rejected
-    window = min(healthy[0].shape[1], max(detector.confirm_steps, 300))
-    ratios = detector.gain_ratios(*(part[:, :window] for part in healthy))
-    out["healthy_gain_ratios"] = dict(zip(env.agents, np.round(ratios, 3).tolist(), strict=True))
+    out["healthy_refit"] = refit_evidence(detector, env.agents, healthy)
     for key, mode, strength in MODES:
         detector.restart()
         rejected = detector.rejected
@@ -131,12 +138,9 @@ def probe_policy(saved: dict, healthy_episodes: int, failure_episodes: int, agen
         first = alarms[0] if alarms else None
         out[key] = {"steps": failed[0].shape[1], "first_alarm_step": first and first[0] + 1,
                     "crossed_step": first and first[3] + 1, "named": first and env.agents[first[1]],
-                    "by": first and first[2], "gain_ratio": first and detector.gain_ratio, "alarms": len(alarms),
+                    "by": first and first[2], "confirmation": first and detector.confirmation, "alarms": len(alarms),
                     "rejected": detector.rejected - rejected}  # fmt: skip
-        # every leg's torque gain refitted on the mode's first steps, relative to the others' (the confirmation)
-        window = min(failed[0].shape[1], max(detector.confirm_steps, 300))
-        ratios = detector.gain_ratios(*(part[:, :window] for part in failed))
-        out[key]["gain_ratios"] = dict(zip(env.agents, np.round(ratios, 3).tolist(), strict=True))
+        out[key]["refit"] = refit_evidence(detector, env.agents, failed)
     env.close()
     return out
 
@@ -162,7 +166,7 @@ def probe_replay(saved: dict, failure_step: int | None, threshold: float, confir
         chunk_rejections = []
         chunk_alarms = cusum_alarms(detector, *(replay[k][:, chunk] for k in ("obs", "actions", "next_obs")),
                                     rejections=chunk_rejections)  # fmt: skip
-        rejections += [(first_step + start + t, a, ratio) for t, a, ratio in chunk_rejections]
+        rejections += [(first_step + start + t, *rest) for t, *rest in chunk_rejections]
         alarms += [(start + t - failure, a, by) for t, a, by, _ in chunk_alarms]
     before, after = [a for a in alarms if a[0] < 0], [a for a in alarms if a[0] >= 0]
     out = {"threshold": threshold, "confirm_steps": detector.confirm_steps, "healthy_steps": failure - needed}
@@ -173,7 +177,7 @@ def probe_replay(saved: dict, failure_step: int | None, threshold: float, confir
     out["false_alarm_steps"] = [first_step + failure + a[0] for a in before]  # global steps
     out["first_false_alarms"] = before[:5]
     out["first_alarm_after_failure"] = after[0] if after else None
-    out["rejected"] = rejections  # (global step, agent, gain ratio) of each candidate the confirmation refused
+    out["rejected"] = rejections  # (global step, agent, score, evidence) of each candidate the refit refused
     return out
 
 
