@@ -462,7 +462,10 @@ def test_the_detection_probe_reads_real_checkpoints_and_refuses_others(monkeypat
     assert replay["healthy_steps"] == failure - 170 and isinstance(replay["false_alarms"], int)
     healthy = detection_probe.probe_replay(detection_probe.load("runs/r/malfunction.pt"), None, threshold=20)
     assert healthy["first_alarm_after_failure"] is None and len(healthy["false_alarm_steps"]) == healthy["false_alarms"]
-    assert len(healthy["rejected"]) == healthy["rejected_crossings"]
+    assert (
+        len(healthy["rejected"]) == healthy["rejected_crossings"]
+        and len(healthy["alarm_refits"]) <= healthy["false_alarms"]
+    )
     torch.save({"script": "maddpg.py", "format": 3, "memory": {}}, tmp_path / "other.pt")
     for path, message in (("other.pt", "is from maddpg.py format 3"), ("none.pt", "no file at none.pt")):
         proc = subprocess.run([sys.executable, os.path.join(REPO, "tools", "detection_probe.py"), "policy", path],

@@ -158,7 +158,7 @@ def probe_replay(saved: dict, failure_step: int | None, threshold: float, confir
         raise ValueError(f"--failure-step {failure_step} is not inside the replay (steps {first_step + needed} to "
                          f"{first_step + total - 1} can be probed)")  # fmt: skip
     detector = detection.DynamicsDetector(replay["obs"].shape[0], threshold, confirm_steps=confirm_steps)
-    alarms, rejections = [], []
+    alarms, rejections, evidence = [], [], []
     for start in range(needed, total, every):
         fit = slice(start - needed, start - detection.FIT_MARGIN)
         detector.fit(*(replay[k][:, fit] for k in ("obs", "actions", "next_obs")))
@@ -167,6 +167,13 @@ def probe_replay(saved: dict, failure_step: int | None, threshold: float, confir
         chunk_alarms = cusum_alarms(detector, *(replay[k][:, chunk] for k in ("obs", "actions", "next_obs")),
                                     rejections=chunk_rejections)  # fmt: skip
         rejections += [(first_step + start + t, *rest) for t, *rest in chunk_rejections]
+        for t, agent, by, crossed in chunk_alarms:  # what a refit on the steps after each crossing sees
+            after = slice(start + crossed + 1, start + crossed + 1 + max(confirm_steps or 0, detection.CONFIRM_STEPS))
+            if after.stop <= total:
+                gain, shift = detector.refit_evidence(*(replay[k][:, after] for k in ("obs", "actions", "next_obs")))
+                evidence.append(
+                    (first_step + start + t, agent, by, round(float(gain[agent]), 3), round(float(shift[agent]), 3))
+                )
         alarms += [(start + t - failure, a, by) for t, a, by, _ in chunk_alarms]
     before, after = [a for a in alarms if a[0] < 0], [a for a in alarms if a[0] >= 0]
     out = {"threshold": threshold, "confirm_steps": detector.confirm_steps, "healthy_steps": failure - needed}
@@ -178,6 +185,7 @@ def probe_replay(saved: dict, failure_step: int | None, threshold: float, confir
     out["first_false_alarms"] = before[:5]
     out["first_alarm_after_failure"] = after[0] if after else None
     out["rejected"] = rejections  # (global step, agent, score, evidence) of each candidate the refit refused
+    out["alarm_refits"] = evidence  # (global step, agent, score, gain ratio, spread shift) after each alarm
     return out
 
 
