@@ -420,6 +420,31 @@ def test_an_ant_script_with_detection_names_the_failed_leg(monkeypatch, tmp_path
     assert (actions[after_alarm:] == 0).all() and (actions[: 10 * 30] != 0).all()
 
 
+def test_a_run_resumed_while_a_candidate_waits_writes_the_same_log(monkeypatch, tmp_path, small_fit):
+    """The checkpoint at episode 11 falls inside the confirmation window of agent_1's crossing (45 steps,
+    the failure at episode 10, 30-step episodes); a copy resumed from it writes the uninterrupted run's log."""
+    import runpy
+    import shutil
+
+    import torch
+
+    monkeypatch.setattr(detection, "CONFIRM_STEPS", 45)
+    script = os.path.join(REPO, "iqf_mqf_ca.py")
+    monkeypatch.chdir(tmp_path)
+    argv = [script, *ANT_TINY, "--n-action-samples", "64", "--checkpoint-every", "11", "--detection", "behaviour"]
+    monkeypatch.setattr(sys, "argv", [*argv, "--run-name", "full"])
+    runpy.run_path(script, run_name="__main__")
+    full = tmp_path / "runs" / "full"
+    moves = torch.load(full / "checkpoint.pt", weights_only=True)["loop"]["detector"]["moves"]
+    assert moves["candidate"] is not None and 0 < len(moves["window"]) < 45  # pending at the checkpoint
+    shutil.copytree(full, tmp_path / "runs" / "cut")
+    os.remove(tmp_path / "runs" / "cut" / "summary.json")
+    monkeypatch.setattr(sys, "argv", [*argv, "--run-name", "cut", "--resume"])
+    runpy.run_path(script, run_name="__main__")
+    rows = (full / "eval.jsonl").read_text()
+    assert (tmp_path / "runs" / "cut" / "eval.jsonl").read_text() == rows and '"kind": "alarm"' in rows
+
+
 def test_a_branch_from_a_trained_team_detects_the_failure(monkeypatch, tmp_path, small_fit):
     """An oracle run writes malfunction.pt; a branch with --detection fits the detector on the checkpoint's
     replay at once and names the leg, and its healthy rows are the source's."""
