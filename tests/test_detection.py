@@ -550,6 +550,29 @@ def test_return_calibration_replays_the_detector_for_every_threshold(tmp_path):
     assert return_calibration.main([str(tmp_path / "flat.txt"), "--failure-episode", "400"]) == 2
 
 
+def test_the_drought_statistic_counts_episodes_without_a_top_decile_return(tmp_path):
+    """Returns 0..99 repeating: 90..99 beat the 90th percentile of the 100 before them, in a burst of ten per
+    100 episodes, so while healthy S peaks at 90 x log(0.99 / 0.9) before each burst; from episode 500 on
+    always 50: no episode reaches the top decile, S grows by log(0.99 / 0.9) an episode and crosses h = 10
+    within ceil(10 / 0.0953) = 105 of them."""
+    sys.path.insert(0, os.path.join(REPO, "tools"))
+    import return_calibration
+
+    returns = [float(i % 100) for i in range(500)] + [50.0] * 200
+    stat = return_calibration.drought_statistic(returns, window=100)
+    step = math.log(0.99 / 0.9)
+    assert stat[:100] == [0.0] * 100 and max(stat[:500]) == pytest.approx(90 * step)  # 90..99 come in one burst
+    assert stat[-1] == pytest.approx(stat[499] + 200 * step)
+    assert return_calibration.first_crossing(stat, 10.0, 500) <= math.ceil(10 / step)
+    (tmp_path / "d.txt").write_text("\n".join(map(str, returns)))
+    out = tmp_path / "d.md"
+    argv = [str(tmp_path / "d.txt"), "--failure-episode", "500", "--candidates", "10", "--statistic", "drought"]
+    assert return_calibration.main([*argv, "--window", "100", "--out", str(out)]) == 0
+    row = out.read_text().splitlines()[2].split(" | ")
+    assert int(row[-1].rstrip(" |")) == return_calibration.first_crossing(stat, 10.0, 500)
+    assert return_calibration.main([*argv, "--window", "5"]) == 2
+
+
 def test_return_calibration_reads_a_run_folder_once_per_episode(tmp_path, capsys):
     """A run folder stands in for a returns file: its charts/episodic_return in step order, the episodes a
     resumed run logs again counted once; a folder without that tag is a one-line error."""

@@ -16,6 +16,13 @@ episode (a resumed run's repeated episodes count once). That is the never-told s
 changes nothing in training, as for MQF and IQF on the Ant (no graph switch, no exploration reset):
 
     python tools/return_calibration.py results/ant_protocol_max/runs/ant__mqf__{1,2} --failure-episode 8000
+
+--statistic drought replays another statistic instead, one the scripts do not have yet: a Bernoulli CUSUM of
+"the best episodes have stopped coming", each episode an event "its return is above the 90th percentile of
+the --window episodes before it" (rate 0.1 while nothing changes) against a rate of 0.01,
+    S <- max(0, S + log(0.01 / 0.1)) after such an episode,  S <- max(0, S + log(0.99 / 0.9)) after any other,
+so S grows by 0.095 an episode while no episode reaches the recent top decile. It is 0 for the first
+--window episodes.
 """
 
 from __future__ import annotations
@@ -24,6 +31,8 @@ import argparse
 import math
 import os
 import sys
+
+import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
@@ -36,6 +45,17 @@ def statistic(returns: list[float]) -> list[float]:
     for value in returns:
         detector.update(value)
         out.append(detector.stat)
+    return out
+
+
+def drought_statistic(returns: list[float], window: int = 1000, p0: float = 0.1, p1: float = 0.01) -> list[float]:
+    """The top-decile drought CUSUM after each episode (see the module docstring)."""
+    top, other = math.log(p1 / p0), math.log((1 - p1) / (1 - p0))
+    out, stat = [0.0] * min(window, len(returns)), 0.0
+    for t in range(window, len(returns)):
+        high = returns[t] > np.percentile(returns[t - window : t], 100 * (1 - p0))
+        stat = max(0.0, stat + (top if high else other))
+        out.append(stat)
     return out
 
 
@@ -63,11 +83,12 @@ def tensorboard_returns(run_dir: str) -> list[float]:
     return [values[step] for step in sorted(values)]
 
 
-def calibrate(runs: dict[str, list[float]], failure: int, candidates: list[float], margin: float):
-    """Per run: the healthy peak and the delays; then the threshold the rule chooses (None: no candidate fits)."""
+def calibrate(runs: dict[str, list[float]], failure: int, candidates: list[float], margin: float, replay=statistic):
+    """Per run: the healthy peak and the delays; then the threshold the rule chooses (None: no candidate fits).
+    `replay`: the statistic replayed (statistic, the ReturnDetector's; or drought_statistic)."""
     rows = []
     for name, returns in runs.items():
-        stat = statistic(returns)
+        stat = replay(returns)
         peak = max(stat[:failure])
         false = [first_crossing(stat, h, 0) for h in candidates]  # an alarm before the failure is a false one
         rows.append([name, failure, round(peak, 2), stat.index(peak) + 1] + [f"false alarm at {f}" if f <= failure
@@ -85,6 +106,9 @@ def main(argv=None) -> int:
     parser.add_argument("--failure-episode", type=int, default=5000, help="episodes before the failure")
     parser.add_argument("--candidates", type=float, nargs="+", default=[10, 15, 20, 30, 50])
     parser.add_argument("--margin", type=float, default=2.0, help="the chosen threshold is >= margin x peak")
+    parser.add_argument("--statistic", choices=("drop", "drought"), default="drop",
+                        help="drop: detection.ReturnDetector's (the scripts'); drought: the top-decile CUSUM above")  # fmt: skip
+    parser.add_argument("--window", type=int, default=1000, help="drought: the episodes its percentile looks back on")
     parser.add_argument("--out", help="also write the table (markdown) here")
     args = parser.parse_args(argv)
     try:
@@ -103,7 +127,11 @@ def main(argv=None) -> int:
             f"error: runs without episodes after the failure episode {args.failure_episode}: {short}", file=sys.stderr
         )
         return 2
-    rows, worst, chosen = calibrate(runs, args.failure_episode, args.candidates, args.margin)
+    if args.window < 10:
+        print("error: --window must be >= 10", file=sys.stderr)
+        return 2
+    replay = statistic if args.statistic == "drop" else lambda r: drought_statistic(r, args.window)
+    rows, worst, chosen = calibrate(runs, args.failure_episode, args.candidates, args.margin, replay)
     head = ["run", "healthy episodes", "peak statistic", "at episode"]
     head += [f"h={h:g}: episodes after the failure to the alarm" for h in args.candidates]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
