@@ -132,7 +132,8 @@ class DynamicsDetector:
     """Per agent, a linear model of its observation's change from (observation, chosen action), and two CUSUMs,
     each relative to the other agents': of how far its error points against the action's predicted effect
     ("effect": the torque stopped acting), and of how much of its error lies along the torques' directions
-    ("spread": the executed torque scatters around the chosen one). See the module docstring."""
+    ("spread": the executed torque scatters around the chosen one); a crossing becomes the alarm once a refit on the
+    steps after it confirms it. See the module docstring."""
 
     def __init__(self, n_agents: int, threshold: float, slack: float = 0.5, ridge: float = 1e-2,
                  confirm_steps: int | None = None, confirm_gain: float | None = None,
