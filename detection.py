@@ -173,10 +173,14 @@ class DynamicsDetector:
         error n would explain, p (B B^T)^-1 p^T with p = e B^T projected. A noisy torque adds its noise's
         share |n B|^2; zero-mean, it leaves z unmoved. The log tames the contact steps' heavy tail."""
         u, e, gains = self._scaled(obs, actions, next_obs)
-        z = -(u * e).sum(-1) / (np.linalg.norm(u, axis=-1) + 1e-6)
-        projected = np.einsum("ane,ade->and", e, gains)
+        return -(u * e).sum(-1) / (np.linalg.norm(u, axis=-1) + 1e-6), self._log_q(e, gains)
+
+    @staticmethod
+    def _log_q(error, gains) -> np.ndarray:
+        """log q of errors (n_agents, N, obs_dim) along torque rows gains (n_agents, act_dim, obs_dim)."""
+        projected = np.einsum("ane,ade->and", error, gains)
         inverse = np.linalg.inv(np.einsum("ade,afe->adf", gains, gains))
-        return z, np.log(np.einsum("and,adf,anf->an", projected, inverse, projected) + 1e-9)
+        return np.log(np.einsum("and,adf,anf->an", projected, inverse, projected) + 1e-9)
 
     def scores(self, obs, actions, next_obs) -> np.ndarray:
         """The effect score z alone (see scores_and_spreads)."""
@@ -207,10 +211,7 @@ class DynamicsDetector:
         gain = (old * refit[:, -act_dim - 1 : -1] * scale).sum((1, 2)) / (old * old).sum((1, 2))
         x = np.concatenate([obs, actions, np.ones(obs.shape[:-1] + (1,))], -1).astype(np.float64)
         error = ((next_obs - obs) - np.einsum("and,ade->ane", x, refit)) * scale
-        projected = np.einsum("ane,ade->and", error, old)
-        inverse = np.linalg.inv(np.einsum("ade,afe->adf", old, old))
-        log_q = np.log(np.einsum("and,adf,anf->an", projected, inverse, projected) + 1e-9)
-        shift = (log_q.mean(1) - np.array(self.spread_mean)) / np.array(self.spread_sd)
+        shift = (self._log_q(error, old).mean(1) - np.array(self.spread_mean)) / np.array(self.spread_sd)
         watched = [i for i in range(self.n_agents) if i not in self.ignored]
 
         def others(values, default):

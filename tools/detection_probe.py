@@ -7,8 +7,8 @@ policy: the checkpoint's greedy policy (an iqf_mqf_ca.py malfunction.pt, model.p
 its training exploration noise; the detector is fitted as the scripts fit it, on the checkpoint's replay (the
 FIT_WINDOW transitions ending FIT_MARGIN steps before its end); then --healthy-episodes healthy episodes count
 false alarms, and for each leg mode --failure-episodes episodes with --agent's leg failed give the steps to
-the first alarm and the agent it names (the statistics restart for each mode). An effect crossing becomes an
-alarm only once the --confirm-steps steps after it confirm it (detection.py), so an alarm's step and the step
+the first alarm and the agent it names (the statistics restart for each mode). A crossing (of either score)
+becomes an alarm only once the --confirm-steps steps after it confirm it (detection.py), so an alarm's step and the step
 its score crossed are both given; --confirm-steps 0 probes the detector as it was before confirmation.
 replay: the scripts' refit protocol (a refit every REFIT_EVERY episodes, taken as REFIT_EVERY x
 max_episode_steps steps) replayed over a checkpoint's replay memory that spans the failure at --failure-step
