@@ -479,7 +479,8 @@ def test_the_detection_probe_reads_real_checkpoints_and_refuses_others(monkeypat
     runpy.run_path(script, run_name="__main__")
     point = detection_probe.load("runs/r/malfunction.pt")
     policy = detection_probe.probe_policy(point, healthy_episodes=2, failure_episodes=2, agent="agent_1", threshold=20)
-    assert policy["healthy_steps"] > 0 and set(policy) >= {"zero", "weak", "noisy", "reversed", "lock"}
+    modes = {"zero", "weak", "noisy", "reversed", "lock", "noisy_1.0", "noisy_0.75"}
+    assert policy["healthy_steps"] > 0 and set(policy) >= modes
     assert policy["zero"]["named"] in (None, "agent_1") and policy["zero"]["steps"] > 0
     assert len(policy["zero"]["refit"]["gain_ratio"]) == 4 and "agent_1" in policy["healthy_refit"]["spread_shift"]
     failure = json.loads((tmp_path / "runs" / "r" / "summary.json").read_text())["before"]["global_step"]

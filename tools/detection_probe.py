@@ -35,9 +35,9 @@ import detection  # noqa: E402
 import iqf_mqf_ca as qf_script  # noqa: E402
 
 # (key, mode, strength): the leg modes probed, noisy at the scripts' default std and (last, so that the others
-# play as before it was added) at twice it
+# play as they did before each was added) at twice it, then between the two (where the detector's limit lies)
 MODES = (("zero", "zero", None), ("weak", "weak", 0.25), ("noisy", "noisy", 0.5), ("reversed", "reversed", None),
-         ("lock", "lock", None), ("noisy_1.0", "noisy", 1.0))  # fmt: skip
+         ("lock", "lock", None), ("noisy_1.0", "noisy", 1.0), ("noisy_0.75", "noisy", 0.75))  # fmt: skip
 
 
 def load(path: str) -> dict:
