@@ -39,7 +39,10 @@ Two signals:
   below CONFIRM_GAIN times the median gain of the other watched legs (a zero, weak, locked or reversed
   torque has lost its effect); a spread candidate if the refit's error along the torques' directions, mean
   log q standardized as the score is, exceeds the other legs' median by CONFIRM_SPREAD (no refit explains
-  a torque's noise). A rejected candidate restarts both statistics.
+  a torque's noise). A rejected candidate restarts both statistics. A noise too weak to move the per-step
+  spread CUSUM (its mean shift below k) still shifts a long window's mean: at every refit the latest
+  WINDOW_STEPS transitions are refitted and a leg whose spread shift exceeds WINDOW_SPREAD is the alarm
+  ("window"); the window is long enough that a collapsing gait's healthy legs stay below it.
 * team return (``ReturnDetector``): a one-sided CUSUM of the episodic team return's standardized drop
   below its running mean, in units of its running mean absolute deviation (exponential averages) and capped
   at 3, S <- max(0, S + min((mean - R) / spread, 3) - k). It times a drop; the agent it names is the one
@@ -62,6 +65,10 @@ FIT_WINDOW, FIT_MARGIN, REFIT_EVERY = 10_000, 2_000, 50
 # gain is below CONFIRM_GAIN of the other legs', a spread one when the refit's error along its torques is
 # CONFIRM_SPREAD above theirs [chosen on seed 2's replay and policy, max target: docs/detection.md].
 CONFIRM_STEPS, CONFIRM_GAIN, CONFIRM_SPREAD = 1_000, 0.4, 0.6
+# Every refit first tests the replay's latest WINDOW_STEPS transitions, refitted, for a leg whose spread shift
+# exceeds WINDOW_SPREAD: a noisy torque too weak to drive the per-step spread CUSUM over h
+# [chosen on seed 2's replay and policy, max target: docs/detection.md].
+WINDOW_STEPS, WINDOW_SPREAD = 2_000, 0.4
 
 
 class MoveDetector:
@@ -137,12 +144,17 @@ class DynamicsDetector:
 
     def __init__(self, n_agents: int, threshold: float, slack: float = 0.5, ridge: float = 1e-2,
                  confirm_steps: int | None = None, confirm_gain: float | None = None,
-                 confirm_spread: float | None = None):  # fmt: skip
-        """confirm_*: None reads the module's CONFIRM_*; confirm_steps 0 makes every crossing an alarm at once."""
+                 confirm_spread: float | None = None, window_steps: int | None = None,
+                 window_spread: float | None = None):  # fmt: skip
+        """confirm_* and window_*: None reads the module's CONFIRM_* and WINDOW_*; confirm_steps 0 makes every
+        crossing an alarm at once, window_steps 0 turns the window test off."""
         self.n_agents, self.threshold, self.slack, self.ridge = n_agents, threshold, slack, ridge
         self.confirm_steps = CONFIRM_STEPS if confirm_steps is None else confirm_steps
         self.confirm_gain = CONFIRM_GAIN if confirm_gain is None else confirm_gain
         self.confirm_spread = CONFIRM_SPREAD if confirm_spread is None else confirm_spread
+        self.window_steps = WINDOW_STEPS if window_steps is None else window_steps
+        self.window_spread = WINDOW_SPREAD if window_spread is None else window_spread
+        self.fitted_episode = None  # the episode of the last refit (a resumed run does not test its window twice)
         self.model = None  # (n_agents, obs_dim + act_dim + 1, obs_dim), set by fit()
         self.noise = None  # (n_agents, obs_dim): the model's error variance per observation entry
         self.mean, self.sd = [0.0] * n_agents, [1.0] * n_agents  # z's level on the fit's own transitions
@@ -221,6 +233,20 @@ class DynamicsDetector:
 
         return gain / others(gain, 1.0), shift - others(shift, 0.0)
 
+    def window_test(self, obs, actions, next_obs) -> np.ndarray | None:
+        """The slow spread test on the latest transitions (n_agents, window_steps, .): refitted, a watched leg
+        whose spread shift (refit_evidence) exceeds window_spread is the alarm, score "window", with its shift
+        as the confirmation. Returns the shifts (None: skipped, while a crossing or a candidate stands)."""
+        watched = [i for i in range(self.n_agents) if i not in self.ignored]
+        if self.model is None or self.crossed_at is not None or self.candidate is not None or not watched:
+            return None
+        shift = self.refit_evidence(obs, actions, next_obs)[1]
+        agent = max(watched, key=lambda i: shift[i])
+        if shift[agent] > self.window_spread:
+            self.crossed_at, self.crossed_by, self.crossed_score = self.steps, agent, "window"
+            self.confirmation = round(float(shift[agent]), 3)
+        return shift
+
     def fit(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> None:
         """Ridge regression per agent on healthy transitions (n_agents, N, .), and z's and log q's level on
         them. The scripts refit on the replay's transitions older than a margin, so a fresh failure is never
@@ -282,7 +308,7 @@ class DynamicsDetector:
                 "spread_mean": list(self.spread_mean), "spread_sd": list(self.spread_sd),
                 "spread_stat": list(self.spread_stat), "candidate": self.candidate, "rejected": self.rejected,
                 "window": [[part.tolist() for part in step] for step in self.window],
-                "confirmation": self.confirmation,
+                "confirmation": self.confirmation, "fitted_episode": self.fitted_episode,
                 "crossed_at": self.crossed_at, "crossed_by": self.crossed_by, "crossed_score": self.crossed_score,
                 "ignored": list(self.ignored)}  # fmt: skip
 
@@ -297,6 +323,7 @@ class DynamicsDetector:
         self.candidate = None if candidate is None else tuple(candidate)
         self.window = [tuple(np.array(part) for part in step) for step in state.get("window", [])]
         self.rejected, self.confirmation = state.get("rejected", 0), state.get("confirmation")
+        self.fitted_episode = state.get("fitted_episode")
         self.crossed_score = state.get("crossed_score")
         self.steps, self.crossed_at, self.crossed_by = state["steps"], state["crossed_at"], state["crossed_by"]
         self.ignored = list(state.get("ignored", []))
@@ -391,9 +418,15 @@ class Detector:
 
 def refit(detector: Detector, memory, episode: int) -> None:
     """The Ant scripts' call at every episode's end: (re)fit the DynamicsDetector on the replay memory
-    (arrays (n_agents, capacity, dim), circular at memory.pos) when due and the memory is long enough."""
+    (arrays (n_agents, capacity, dim), circular at memory.pos) when due and the memory is long enough, after
+    the window test on its latest window_steps transitions (once per episode: a resumed run's call repeats
+    nothing)."""
     moves, needed = detector.moves, FIT_WINDOW + FIT_MARGIN
-    if memory.size < needed or (moves.model is not None and episode % REFIT_EVERY):
+    if memory.size < needed or (moves.model is not None and episode % REFIT_EVERY) or moves.fitted_episode == episode:
         return
+    if moves.window_steps and memory.size >= moves.window_steps:  # tested against a model that never saw it
+        latest = (memory.pos - moves.window_steps + np.arange(moves.window_steps)) % memory.capacity
+        moves.window_test(memory.obs[:, latest], memory.actions[:, latest], memory.next_obs[:, latest])
+    moves.fitted_episode = episode
     idx = (memory.pos - needed + np.arange(FIT_WINDOW)) % memory.capacity  # oldest first, margin left out
     moves.fit(memory.obs[:, idx], memory.actions[:, idx], memory.next_obs[:, idx])

@@ -120,16 +120,16 @@ def test_a_script_with_detection_names_green_and_reacts_to_its_alarm(tmp_path):
     assert "episode 3" in proc.stdout and "green malfunctions" in proc.stdout
 
 
-def synthetic_legs(rng, gains, steps, failed=None, noisy=None, factor=0.0):
+def synthetic_legs(rng, gains, steps, failed=None, noisy=None, factor=0.0, std=1.0):
     """Transitions (n, steps, .) of legs whose observation changes by the executed torque through `gains` plus
-    noise of std 0.1; leg `failed` executes its chosen torque times `factor`, leg `noisy` plus N(0, 1)."""
+    noise of std 0.1; leg `failed` executes its chosen torque times `factor`, leg `noisy` plus N(0, std^2)."""
     n, act_dim, obs_dim = gains.shape
     obs, actions = rng.normal(size=(n, steps, obs_dim)), rng.uniform(-1, 1, (n, steps, act_dim))
     executed = actions.copy()
     if failed is not None:
         executed[failed] *= factor
     if noisy is not None:
-        executed[noisy] += rng.normal(size=(steps, act_dim))
+        executed[noisy] += std * rng.normal(size=(steps, act_dim))
     change = np.einsum("nsk,nke->nse", executed, gains) + 0.1 * rng.normal(size=(n, steps, obs_dim))
     return obs, actions, obs + change
 
@@ -224,6 +224,57 @@ def test_dynamics_detector_finds_a_noisy_torque_by_its_spread():
     assert q == pytest.approx(by_hand, rel=1e-6)
     detector.forget(2)
     assert detector.spread_stat == [0.0] * n and detector.ignored == [2]
+
+
+class Memory:
+    """The scripts' replay memory as detection.refit reads it: arrays (n_agents, capacity, dim), circular."""
+
+    def __init__(self, n, capacity, obs_dim, act_dim):
+        self.capacity, self.pos, self.size = capacity, 0, 0
+        self.obs, self.next_obs = np.zeros((n, capacity, obs_dim)), np.zeros((n, capacity, obs_dim))
+        self.actions = np.zeros((n, capacity, act_dim))
+
+    def add(self, transitions):
+        for o, a, o2 in zip(*(x.transpose(1, 0, 2) for x in transitions), strict=True):
+            self.obs[:, self.pos], self.actions[:, self.pos], self.next_obs[:, self.pos] = o, a, o2
+            self.pos, self.size = (self.pos + 1) % self.capacity, min(self.size + 1, self.capacity)
+
+
+@pytest.mark.parametrize("noisy", [False, True])
+def test_the_window_test_names_a_noise_too_weak_for_the_spread_cusum(noisy):
+    """Agent 1's torque gets a noise of std 0.04: over WINDOW_STEPS steps its spread CUSUM does not reach h
+    (the mean shift per step is below the slack), but at the next refit (detection.refit, every REFIT_EVERY
+    episodes) the window test refits the latest WINDOW_STEPS steps, finds its spread shift above
+    WINDOW_SPREAD and the detector's alarm names it (score "window"). Healthy legs: no alarm. A second call at
+    the same episode (a resumed run) tests nothing again; window_steps=0 is the detector without the test."""
+    rng = np.random.default_rng(4)
+    gains = rng.normal(size=(4, 2, 5))
+    memory = Memory(4, 20_000, 5, 2)
+    memory.add(synthetic_legs(rng, gains, detection.FIT_WINDOW + detection.FIT_MARGIN))
+    detectors = [detection.DynamicsDetector(4, threshold=20.0, window_steps=w) for w in (None, 0)]
+    team = [detection.Detector("behaviour", ["a", "b", "c", "d"], 0, 0, 20.0, 30.0, moves=d) for d in detectors]
+    for d in team:
+        detection.refit(d, memory, 0)  # the first fit: no model yet, so no window to test
+    steps = synthetic_legs(rng, gains, detection.WINDOW_STEPS, noisy=1 if noisy else None, std=0.04)
+    memory.add(steps)
+    for d in team:
+        feed(d.moves, steps)
+        assert d.moves.crossed_at is None and d.moves.candidate is None and max(d.moves.spread_stat) < 20
+        assert d.episode_end(0.0, 49, 0) is None
+        model = d.moves.model.copy()
+        detection.refit(d, memory, detection.REFIT_EVERY)
+        assert not np.array_equal(model, d.moves.model)  # refitted after the test
+    alarm = team[0].episode_end(0.0, detection.REFIT_EVERY + 1, 0)
+    if noisy:
+        assert alarm["agent"] == "b" and alarm["score"] == "window"
+        assert alarm["confirmation"] > detection.WINDOW_SPREAD
+    else:
+        assert alarm is None
+    assert team[1].episode_end(0.0, detection.REFIT_EVERY + 1, 0) is None  # no window test
+    team[0].moves.restart()
+    model = team[0].moves.model.copy()
+    detection.refit(team[0], memory, detection.REFIT_EVERY)  # as a run resumed at this episode calls it
+    assert team[0].moves.crossed_at is None and np.array_equal(model, team[0].moves.model)
 
 
 @pytest.mark.parametrize(

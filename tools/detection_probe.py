@@ -38,6 +38,7 @@ import iqf_mqf_ca as qf_script  # noqa: E402
 # play as they did before each was added) at twice it, then between the two (where the detector's limit lies)
 MODES = (("zero", "zero", None), ("weak", "weak", 0.25), ("noisy", "noisy", 0.5), ("reversed", "reversed", None),
          ("lock", "lock", None), ("noisy_1.0", "noisy", 1.0), ("noisy_0.75", "noisy", 0.75))  # fmt: skip
+WINDOW_MODES = (("noisy", "noisy", 0.5), ("noisy_0.4", "noisy", 0.4))  # and healthy: the window test's margins
 
 
 def load(path: str) -> dict:
@@ -90,7 +91,7 @@ def refit_evidence(detector: detection.DynamicsDetector, agents: list[str], step
 
 
 def probe_policy(saved: dict, healthy_episodes: int, failure_episodes: int, agent: str, threshold: float,
-                 confirm_steps: int | None = None) -> dict:  # fmt: skip
+                 confirm_steps: int | None = None, window_steps: int | None = None) -> dict:  # fmt: skip
     fields = {f.name for f in dataclasses.fields(qf_script.Args)}
     args = qf_script.Args(**{k: v for k, v in saved["args"].items() if k in fields})
     env = qf_script.make_env(args)
@@ -98,7 +99,8 @@ def probe_policy(saved: dict, healthy_episodes: int, failure_episodes: int, agen
     qf = qf_script.StackedQFunctionals(env.n_agents, env.obs_dim, basis.n_features, args.hidden_size)
     qf.load_state_dict(saved["nets"]["qf"])
     rng, generator = np.random.default_rng(args.seed), torch.Generator().manual_seed(args.seed)
-    detector = detection.DynamicsDetector(env.n_agents, threshold, confirm_steps=confirm_steps)
+    detector = detection.DynamicsDetector(env.n_agents, threshold, confirm_steps=confirm_steps,
+                                          window_steps=window_steps)  # fmt: skip
     replay = chronological(saved["memory"])
     end = replay["obs"].shape[1] - detection.FIT_MARGIN
     detector.fit(*(replay[k][:, end - detection.FIT_WINDOW : end] for k in ("obs", "actions", "next_obs")))
@@ -141,11 +143,25 @@ def probe_policy(saved: dict, healthy_episodes: int, failure_episodes: int, agen
                     "by": first and first[2], "confirmation": first and detector.confirmation, "alarms": len(alarms),
                     "rejected": detector.rejected - rejected}  # fmt: skip
         out[key]["refit"] = refit_evidence(detector, env.agents, failed)
+    out["window"] = {}  # the scripts' window test (at a refit) on the first window_steps steps of each mode
+    for key, mode, strength in (("healthy", None, None), *WINDOW_MODES) if detector.window_steps else ():
+        detector.restart()
+        env.set_malfunction(agent, mode, strength=strength) if mode else env.set_malfunction(None)
+        parts = []
+        while sum(part[0].shape[1] for part in parts) < detector.window_steps:
+            parts.append(play(1, 30_000 + len(parts)))
+        env.set_malfunction(None)
+        steps = [np.concatenate(x, 1)[:, : detector.window_steps] for x in zip(*parts, strict=True)]
+        shift = detector.window_test(*steps)
+        named = None if detector.crossed_at is None else env.agents[detector.crossed_by]
+        out["window"][key] = {"steps": detector.window_steps, "episodes": len(parts), "named": named,
+                              "spread_shift": dict(zip(env.agents, np.round(shift, 3).tolist(), strict=True))}  # fmt: skip
     env.close()
     return out
 
 
-def probe_replay(saved: dict, failure_step: int | None, threshold: float, confirm_steps: int | None = None) -> dict:
+def probe_replay(saved: dict, failure_step: int | None, threshold: float, confirm_steps: int | None = None,
+                 window_steps: int | None = None) -> dict:  # fmt: skip
     replay = chronological(saved["memory"])
     total = replay["obs"].shape[1]
     first_step = saved["loop"]["global_step"] - total  # the global step of the oldest transition
@@ -157,9 +173,18 @@ def probe_replay(saved: dict, failure_step: int | None, threshold: float, confir
     if not needed <= failure < total + (failure_step is None):
         raise ValueError(f"--failure-step {failure_step} is not inside the replay (steps {first_step + needed} to "
                          f"{first_step + total - 1} can be probed)")  # fmt: skip
-    detector = detection.DynamicsDetector(replay["obs"].shape[0], threshold, confirm_steps=confirm_steps)
-    alarms, rejections, evidence = [], [], []
+    detector = detection.DynamicsDetector(replay["obs"].shape[0], threshold, confirm_steps=confirm_steps,
+                                          window_steps=window_steps)  # fmt: skip
+    alarms, rejections, evidence, windows = [], [], [], []
     for start in range(needed, total, every):
+        if detector.window_steps:  # detection.refit: the latest window_steps steps, before the model is refitted
+            latest = slice(start - detector.window_steps, start)
+            shift = detector.window_test(*(replay[k][:, latest] for k in ("obs", "actions", "next_obs")))
+            if shift is not None:
+                windows.append(shift)
+            if detector.crossed_at is not None:
+                alarms.append((start - 1 - failure, detector.crossed_by, "window"))
+                detector.restart()
         fit = slice(start - needed, start - detection.FIT_MARGIN)
         detector.fit(*(replay[k][:, fit] for k in ("obs", "actions", "next_obs")))
         chunk = slice(start, min(start + every, total))
@@ -180,12 +205,14 @@ def probe_replay(saved: dict, failure_step: int | None, threshold: float, confir
     out |= {"first_healthy_step": first_step + needed, "rejected_crossings": detector.rejected}
     out["false_alarms"] = len(before)
     out["false_alarms_by_agent"] = np.bincount([a[1] for a in before], minlength=replay["obs"].shape[0]).tolist()
-    out["false_alarms_by_statistic"] = {by: sum(a[2] == by for a in before) for by in ("effect", "spread")}
+    out["false_alarms_by_statistic"] = {by: sum(a[2] == by for a in before) for by in ("effect", "spread", "window")}
     out["false_alarm_steps"] = [first_step + failure + a[0] for a in before]  # global steps
     out["first_false_alarms"] = before[:5]
     out["first_alarm_after_failure"] = after[0] if after else None
     out["rejected"] = rejections  # (global step, agent, score, evidence) of each candidate the refit refused
     out["alarm_refits"] = evidence  # (global step, agent, score, gain ratio, spread shift) after each alarm
+    if windows:  # the window tests' spread shifts, per leg: their largest (how close a healthy leg came)
+        out["window_tests"], out["window_max_shift"] = len(windows), np.round(np.max(windows, 0), 3).tolist()
     return out
 
 
@@ -201,17 +228,20 @@ def main() -> None:
                         "the whole replay is healthy, as in a malfunction.pt, and only false alarms are counted)")  # fmt: skip
     parser.add_argument("--confirm-steps", type=int, default=detection.CONFIRM_STEPS,
                         help="steps after an effect crossing that confirm it (0: every crossing is an alarm)")  # fmt: skip
+    parser.add_argument("--window-steps", type=int, default=detection.WINDOW_STEPS,
+                        help="the window test's length (0: no window test, the detector as before it)")  # fmt: skip
     parser.add_argument("--out", help="also write the numbers to this JSON file")
     cli = parser.parse_args()
     try:
-        if cli.threshold <= 0 or min(cli.healthy_episodes, cli.failure_episodes) < 1 or cli.confirm_steps < 0:
-            raise ValueError("--threshold must be > 0, the episode counts >= 1 and --confirm-steps >= 0")
+        if cli.threshold <= 0 or min(cli.healthy_episodes, cli.failure_episodes) < 1 or min(cli.confirm_steps, cli.window_steps) < 0:  # fmt: skip
+            raise ValueError("--threshold must be > 0, the episode counts >= 1, --confirm-steps and "
+                             "--window-steps >= 0")  # fmt: skip
         saved = load(cli.path)
         if cli.kind == "policy":
             result = probe_policy(saved, cli.healthy_episodes, cli.failure_episodes, cli.agent, cli.threshold,
-                                  cli.confirm_steps)  # fmt: skip
+                                  cli.confirm_steps, cli.window_steps)  # fmt: skip
         else:
-            result = probe_replay(saved, cli.failure_step, cli.threshold, cli.confirm_steps)
+            result = probe_replay(saved, cli.failure_step, cli.threshold, cli.confirm_steps, cli.window_steps)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
