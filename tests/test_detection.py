@@ -543,6 +543,10 @@ def test_the_detection_probe_reads_real_checkpoints_and_refuses_others(monkeypat
         len(healthy["rejected"]) == healthy["rejected_crossings"]
         and len(healthy["alarm_refits"]) <= healthy["false_alarms"]
     )
+    tiled = detection_probe.probe_replay(detection_probe.load("runs/r/malfunction.pt"), None, 20, window_steps=40,
+                                         tile=True)  # fmt: skip
+    assert tiled["window_tests"] >= 1 and len(tiled["window_max_shift"]) == 4
+    assert tiled["tiled_windows"]["windows"] >= tiled["window_tests"] and tiled["tiled_windows"]["steps"] == 40
     torch.save({"script": "maddpg.py", "format": 3, "memory": {}}, tmp_path / "other.pt")
     for path, message in (("other.pt", "is from maddpg.py format 3"), ("none.pt", "no file at none.pt")):
         proc = subprocess.run([sys.executable, os.path.join(REPO, "tools", "detection_probe.py"), "policy", path],

@@ -14,7 +14,9 @@ replay: the scripts' refit protocol (a refit every REFIT_EVERY episodes, taken a
 max_episode_steps steps) replayed over a checkpoint's replay memory that spans the failure at --failure-step
 (the global step of the run's "before" test row): false alarms before it, the first alarm after it; without
 --failure-step (a malfunction.pt: its replay is all healthy) the false alarms only, and the global steps at
-which they fire.
+which they fire. Both also run the window test (detection.refit's, before each refit): policy on the first
+--window-steps steps of healthy play and of a noisy leg (std 0.5 and 0.4), replay before each refit as the
+scripts do (--tile-windows: on every window too).
 Files load with torch.load(weights_only=True); a file of another script or format is a one-line error.
 """
 
@@ -161,7 +163,7 @@ def probe_policy(saved: dict, healthy_episodes: int, failure_episodes: int, agen
 
 
 def probe_replay(saved: dict, failure_step: int | None, threshold: float, confirm_steps: int | None = None,
-                 window_steps: int | None = None) -> dict:  # fmt: skip
+                 window_steps: int | None = None, tile: bool = False) -> dict:  # fmt: skip
     replay = chronological(saved["memory"])
     total = replay["obs"].shape[1]
     first_step = saved["loop"]["global_step"] - total  # the global step of the oldest transition
@@ -175,7 +177,7 @@ def probe_replay(saved: dict, failure_step: int | None, threshold: float, confir
                          f"{first_step + total - 1} can be probed)")  # fmt: skip
     detector = detection.DynamicsDetector(replay["obs"].shape[0], threshold, confirm_steps=confirm_steps,
                                           window_steps=window_steps)  # fmt: skip
-    alarms, rejections, evidence, windows = [], [], [], []
+    alarms, rejections, evidence, windows, tiled = [], [], [], [], []
     for start in range(needed, total, every):
         if detector.window_steps:  # detection.refit: the latest window_steps steps, before the model is refitted
             latest = slice(start - detector.window_steps, start)
@@ -188,6 +190,10 @@ def probe_replay(saved: dict, failure_step: int | None, threshold: float, confir
         fit = slice(start - needed, start - detection.FIT_MARGIN)
         detector.fit(*(replay[k][:, fit] for k in ("obs", "actions", "next_obs")))
         chunk = slice(start, min(start + every, total))
+        step = detector.window_steps if tile else 0  # 0: no tiling
+        for w in range(start, chunk.stop - step + 1, step) if step else ():
+            tiled.append(detector.refit_evidence(*(replay[k][:, w : w + detector.window_steps] for k in
+                                                   ("obs", "actions", "next_obs")))[1])  # fmt: skip
         chunk_rejections = []
         chunk_alarms = cusum_alarms(detector, *(replay[k][:, chunk] for k in ("obs", "actions", "next_obs")),
                                     rejections=chunk_rejections)  # fmt: skip
@@ -213,6 +219,10 @@ def probe_replay(saved: dict, failure_step: int | None, threshold: float, confir
     out["alarm_refits"] = evidence  # (global step, agent, score, gain ratio, spread shift) after each alarm
     if windows:  # the window tests' spread shifts, per leg: their largest (how close a healthy leg came)
         out["window_tests"], out["window_max_shift"] = len(windows), np.round(np.max(windows, 0), 3).tolist()
+    if tiled:  # every window of the replay, not only the one before each refit: how often a leg passes the test
+        out["tiled_windows"] = {"steps": detector.window_steps, "windows": len(tiled),
+                                "max_shift": np.round(np.max(tiled, 0), 3).tolist(),
+                                "legs_over_threshold": int((np.array(tiled) > detector.window_spread).sum())}  # fmt: skip
     return out
 
 
@@ -230,6 +240,8 @@ def main() -> None:
                         help="steps after an effect crossing that confirm it (0: every crossing is an alarm)")  # fmt: skip
     parser.add_argument("--window-steps", type=int, default=detection.WINDOW_STEPS,
                         help="the window test's length (0: no window test, the detector as before it)")  # fmt: skip
+    parser.add_argument("--tile-windows", action="store_true", help="replay: also test every --window-steps "
+                        "window of the replay against the model of its refit period (the test's false-alarm odds)")  # fmt: skip
     parser.add_argument("--out", help="also write the numbers to this JSON file")
     cli = parser.parse_args()
     try:
@@ -241,7 +253,8 @@ def main() -> None:
             result = probe_policy(saved, cli.healthy_episodes, cli.failure_episodes, cli.agent, cli.threshold,
                                   cli.confirm_steps, cli.window_steps)  # fmt: skip
         else:
-            result = probe_replay(saved, cli.failure_step, cli.threshold, cli.confirm_steps, cli.window_steps)
+            result = probe_replay(saved, cli.failure_step, cli.threshold, cli.confirm_steps, cli.window_steps,
+                                  cli.tile_windows)  # fmt: skip
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
