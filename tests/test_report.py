@@ -418,14 +418,15 @@ def test_compare_lists_differing_options_final_levels_and_peak_td_loss(tmp_path)
     from torch.utils.tensorboard import SummaryWriter
 
     runs = tmp_path / "runs"
-    for name, lr, rets in (
-        ("slow", 1e-4, [-50.0, -40.0, -30.0, -20.0]),
-        ("fast", 1e-3, [-10.0, 0.0, 5.0, 8.0]),
+    for name, lr, later, rets in (
+        ("slow", 1e-4, [], [-50.0, -40.0, -30.0, -20.0]),
+        ("fast", 1e-3, ["agent_2@300"], [-10.0, 0.0, 5.0, 8.0]),
     ):
         rows = [ant_row("eval", 100 * (i + 1), "before", r, 1.0 + i) for i, r in enumerate(rets)]
         d = write_run(runs, name, "MQF", 1, rows, ant_row("test", 400, "before", -1.0, 2.0),
                       ant_row("test", 400, "after", -2.0, 3.0), env_id="Ant-4x2", total=400, malfunction=399)  # fmt: skip
         config = json.loads((d / "config.json").read_text()) | {"learning_rate": lr, "tau": 0.01}
+        config["later_malfunctions"] = later  # a list-valued option that differs: printed as it is
         (d / "config.json").write_text(json.dumps(config))
     with SummaryWriter(runs / "fast") as writer:  # only one run logged a TD loss; the malfunction: step 40000
         for step, loss, mse, q, norm in [(0, 3.0, 6.0, -5.0, 1.0), (40000, 7e5, 9e5, -80.0, 30.0),
@@ -438,8 +439,8 @@ def test_compare_lists_differing_options_final_levels_and_peak_td_loss(tmp_path)
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     rows = {r["run"]: r for r in read_csv(runs / "compare.csv")}
-    # learning_rate differs, so it is a column; tau, the seed and the method are shared, so they are not
-    assert set(rows["fast"]) == {"run", "learning_rate", "before_team_return", "before_origin_distance",
+    # learning_rate and later_malfunctions differ, so they are columns; tau, the seed, the method are shared
+    assert set(rows["fast"]) == {"run", "later_malfunctions", "learning_rate", "before_team_return", "before_origin_distance",
                                  "final2_team_return", "final2_origin_distance", "peak_td_loss",
                                  "peak_td_mse_before", "peak_td_mse_after", "peak_abs_q_taken", "peak_grad_norm"}  # fmt: skip
     assert float(rows["fast"]["learning_rate"]) == 1e-3 and float(rows["slow"]["learning_rate"]) == 1e-4
@@ -450,7 +451,7 @@ def test_compare_lists_differing_options_final_levels_and_peak_td_loss(tmp_path)
     fast = {k: float(v) for k, v in rows["fast"].items() if k.startswith("peak")}
     assert (fast["peak_td_mse_before"], fast["peak_td_mse_after"]) == (9e5, 20.0)  # split at the test's step
     assert (fast["peak_abs_q_taken"], fast["peak_grad_norm"]) == (80.0, 30.0)
-    assert "| fast | 0.001 |" in (runs / "compare.md").read_text()
+    assert "| fast | ['agent_2@300'] | 0.001 |" in (runs / "compare.md").read_text()
 
 
 def test_compare_without_runs_is_a_one_line_error(tmp_path):

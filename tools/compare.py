@@ -84,7 +84,9 @@ def diagnostics(run_dir: Path, split_step: int | None) -> dict[str, float]:
 def fmt(x) -> str:
     if x is None or (isinstance(x, float) and math.isnan(x)):
         return "—"
-    return str(x) if isinstance(x, int) else f"{x:.4g}"  # 11000 episodes, not 1.1e+04
+    if not isinstance(x, float):  # ints (11000 episodes, not 1.1e+04), and options that are lists or text
+        return str(x)
+    return f"{x:.4g}"
 
 
 def main(args: Args) -> None:
