@@ -116,7 +116,11 @@ class MoveDetector:
 
     def suspect(self) -> int:
         """The watched agent with the largest statistic now."""
-        return max((i for i in range(self.n_agents) if i not in self.ignored), key=lambda i: self.stat[i])
+        return max(self.watched(), key=lambda i: self.stat[i])
+
+    def watched(self) -> list[int]:
+        """The agents not yet named."""
+        return [i for i in range(self.n_agents) if i not in self.ignored]
 
     def forget(self, agent: int) -> None:
         """Stop watching ``agent`` (the team has named it) and restart every statistic: what the others
@@ -224,7 +228,7 @@ class DynamicsDetector:
         x = np.concatenate([obs, actions, np.ones(obs.shape[:-1] + (1,))], -1).astype(np.float64)
         error = ((next_obs - obs) - np.einsum("and,ade->ane", x, refit)) * scale
         shift = (self._log_q(error, old).mean(1) - np.array(self.spread_mean)) / np.array(self.spread_sd)
-        watched = [i for i in range(self.n_agents) if i not in self.ignored]
+        watched = self.watched()
 
         def others(values, default):
             return np.array(
@@ -237,7 +241,7 @@ class DynamicsDetector:
         """The slow spread test on the latest transitions (n_agents, window_steps, .): refitted, a watched leg
         whose spread shift (refit_evidence) exceeds window_spread is the alarm, score "window", with its shift
         as the confirmation. Returns the shifts (None: skipped, while a crossing or a candidate stands)."""
-        watched = [i for i in range(self.n_agents) if i not in self.ignored]
+        watched = self.watched()
         if self.model is None or self.crossed_at is not None or self.candidate is not None or not watched:
             return None
         shift = self.refit_evidence(obs, actions, next_obs)[1]
@@ -261,7 +265,7 @@ class DynamicsDetector:
         if self.model is None:
             return
         z, spread = self.scores_and_spreads(obs[:, None], actions[:, None], next_obs[:, None])
-        watched = [i for i in range(self.n_agents) if i not in self.ignored]
+        watched = self.watched()
         for stat, value, mean, sd in (
             (self.stat, z[:, 0], self.mean, self.sd),
             (self.spread_stat, spread[:, 0], self.spread_mean, self.spread_sd),
@@ -289,7 +293,7 @@ class DynamicsDetector:
                     self.rejected += 1
                     self.restart()
 
-    suspect = MoveDetector.suspect
+    suspect, watched = MoveDetector.suspect, MoveDetector.watched
 
     def forget(self, agent: int) -> None:
         MoveDetector.forget(self, agent)
