@@ -273,6 +273,41 @@ def test_tables_and_figures_on_synthetic_logs(tmp_path):
     assert "Table I" in proc.stdout and "Table II" in proc.stdout  # the tables are printed too
 
 
+def test_per_seed_paired_comparison_on_known_differences(tmp_path):
+    """Seed 1: CA-MQF's post-malfunction evals are MQF's plus 1, 2, ..., 10 (distance plus 0.1 each), its final
+    test 30 higher: mean difference 5.5, ahead in 10 of 10, exact Wilcoxon p = 2 / 2^10. Seed 2: identical
+    curves: difference 0, no p. With 5 seeds per method there is no per-seed table."""
+    runs, out = tmp_path / "runs", tmp_path / "results"
+    for seed, gap in ((1, 1.0), (2, 0.0)):
+        for method, plus in (("MQF", 0.0), ("CA-MQF", gap)):
+            rows = [ant_row("eval", e, "before", 50.0, 8.0) for e in range(10, 101, 10)]
+            rows += [ant_row("eval", e, "after", 40.0 + plus * k, 9.0 + 0.1 * plus * k) for k, e in enumerate(range(110, 201, 10), 1)]  # fmt: skip
+            before, after = (
+                ant_row("test", 100, "before", 50.0, 8.0),
+                ant_row("test", 200, "after", 60.0 + 30 * plus, 9.0),
+            )
+            write_run(runs, f"a__{method.lower()}__{seed}", method, seed, rows, before, after, env_id="Ant-4x2")
+    proc = run_report(runs, out, "--no-figures")
+    assert proc.returncode == 0, proc.stderr
+    paired = {(r["seed"], r["metric"]): r for r in read_csv(out / "paired.csv")}
+    one = paired[("1", "team_return")]
+    assert (one["a"], one["b"], one["n_evals"], one["a_ahead"]) == ("CA-MQF", "MQF", "10", "10")
+    assert float(one["mean_diff"]) == pytest.approx(5.5) and float(one["final_test_diff"]) == pytest.approx(30.0)
+    assert float(one["ci_lo"]) < 5.5 < float(one["ci_hi"]) and float(one["ci_lo"]) >= 1.0
+    assert float(one["wilcoxon_p"]) == pytest.approx(2 / 2**10, rel=1e-5)  # the csv keeps 6 digits
+    assert float(paired[("1", "origin_distance")]["mean_diff"]) == pytest.approx(0.55)
+    two = paired[("2", "team_return")]
+    assert float(two["mean_diff"]) == 0.0 and two["a_ahead"] == "0" and two["wilcoxon_p"] == "nan"
+    assert "Per seed, method against method" in (out / "paired.md").read_text()
+    for seed in (3, 4, 5):  # five seeds each: the comparison table's intervals over seeds take over
+        for method in ("MQF", "CA-MQF"):
+            rows = [ant_row("eval", e, "before" if e <= 100 else "after", 50.0, 8.0) for e in range(10, 201, 10)]
+            before, after = ant_row("test", 100, "before", 50.0, 8.0), ant_row("test", 200, "after", 60.0, 9.0)
+            write_run(runs, f"a__{method.lower()}__{seed}", method, seed, rows, before, after, env_id="Ant-4x2")
+    (out / "paired.md").unlink()
+    assert run_report(runs, out, "--no-figures").returncode == 0 and not (out / "paired.md").exists()
+
+
 def test_half_written_last_line_is_read_up_to_it(tmp_path):
     runs = tmp_path / "runs"
     grid_run(runs, "g__vdn__1", "VDN", 1, [6.0] * 4, [1.0] * 4, tail='{"kind": "eval", "episode": 21')

@@ -7,6 +7,7 @@ Reads every runs/<run_name>/ (config.json, eval.jsonl, summary.json; the logging
   table1.md/.csv    grid-world: each agent's greedy reward and the sum, before/after the malfunction
   table2.md/.csv    Ant: episode return, the paper's 4x "team reward" and origin distance, before/after
   recovery.md/.csv  drop at the malfunction, episodes to recover, post-malfunction area under the curve
+  paired.md/.csv    where a method has fewer than 5 seeds: per seed, method against method, paired by eval
   runs.csv          the per-run numbers behind every mean (for auditing)
   fig_gridworld_curves.png, fig_ant_curves.png, fig_ant_trajectories.png
 with the paper's numbers side by side. Every "±" is a 95% Student-t confidence interval over seeds:
@@ -670,6 +671,61 @@ def comparison_table(groups: dict, opts: dict) -> tuple[str, list[str], list[lis
     return md, cols, csv_rows
 
 
+def paired_by_eval(a: Run, b: Run, key: str) -> dict:
+    """Two runs of one seed (B's pre-malfunction training shared, as a branch shares it): A - B at every
+    post-malfunction eval episode both logged, its mean, the percentile bootstrap CI over those evals and the
+    Wilcoxon signed-rank p; and the difference of the final greedy tests."""
+    after_a = {r["episode"]: r[key] for r in a.evals if r.get("phase") == "after" and key in r}
+    after_b = {r["episode"]: r[key] for r in b.evals if r.get("phase") == "after" and key in r}
+    diff = np.array([after_a[e] - after_b[e] for e in sorted(set(after_a) & set(after_b))], dtype=float)
+    tests = [(run.summary.get("after") or {}).get(key) for run in (a, b)]
+    out = {"n": len(diff), "ahead": int((diff > 0).sum()), "mean": float(diff.mean()) if len(diff) else math.nan}
+    out["lo"], out["hi"] = bootstrap_ci((diff,), np.mean) if len(diff) >= 2 else (math.nan, math.nan)
+    out["p"] = float(stats.wilcoxon(diff).pvalue) if len(diff) >= 2 and np.any(diff) else math.nan
+    out["test"] = tests[0] - tests[1] if None not in tests else math.nan
+    return out
+
+
+def paired_table(groups: dict, opts: dict) -> tuple[str, list[str], list[list]] | None:
+    """Where a method has fewer than PER_SEED_BELOW seeds: per seed, A against B paired by eval episode after
+    the malfunction (None: every method has enough seeds for the comparison table)."""
+    header = ["A vs B", "Env", "Seed", "Metric", "final test A − B", "evals (A ahead)", "mean A − B over evals",
+              "95% bootstrap CI", "Wilcoxon p"]  # fmt: skip
+    rows, csv_rows = [], []
+    for env in sorted({env for env, _ in groups}):
+        by_method = {m: {r.seed: r for r in rs} for (e, m), rs in groups.items() if e == env}
+        if all(len(runs) >= PER_SEED_BELOW for runs in by_method.values()):
+            continue
+        keys = ("team_return",) if env == "gridworld" else ("team_return", "origin_distance")
+        for a, b in PAIRS["gridworld" if env == "gridworld" else "ant"]:
+            for seed in sorted(set(by_method.get(a, {})) & set(by_method.get(b, {})), key=str):
+                for key in keys:
+                    c = paired_by_eval(by_method[a][seed], by_method[b][seed], key)
+                    ci = "—" if not np.isfinite(c["lo"]) else f"[{c['lo']:.2f}, {c['hi']:.2f}]"
+                    p = "—" if not np.isfinite(c["p"]) else f"{c['p']:.3f}"
+                    rows.append([f"{a} vs {b}", env, str(seed), key, f"{c['test']:.2f}", f"{c['n']} ({c['ahead']})",
+                                 f"{c['mean']:.2f}", ci, p])  # fmt: skip
+                    csv_rows.append([a, b, env, seed, key, c["test"], c["n"], c["ahead"], c["mean"], c["lo"], c["hi"],
+                                     c["p"]])  # fmt: skip
+    if not rows:
+        return None
+    md = "\n\n".join(
+        [
+            "**Per seed, method against method after the malfunction (too few seeds for an interval over seeds).**",
+            md_table(header, rows),
+            "Final test: the difference of the two runs' greedy tests at the end (their episodes' standard "
+            "deviations are in the runs' logs). Evals: the post-malfunction eval episodes both runs logged, paired "
+            "by episode; mean, 95% percentile bootstrap CI over those evals (10000 resamples, seed 0) and the "
+            "two-sided Wilcoxon signed-rank p. Successive evals of one run are autocorrelated, so the CI and p "
+            "are if anything too optimistic; they say whether one seed's two curves can be told apart, not how "
+            "the methods compare in general.",
+        ]
+    )
+    cols = ["a", "b", "env_id", "seed", "metric", "final_test_diff", "n_evals", "a_ahead", "mean_diff", "ci_lo",
+            "ci_hi", "wilcoxon_p"]  # fmt: skip
+    return md, cols, csv_rows
+
+
 def aggregate_table(groups: dict, opts: dict) -> tuple[str, list[str], list[list]]:
     """IQM of each run's final level with a bootstrap CI (Agarwal et al., 2021), per method and env."""
     header = ["Method", "Env", "n", "IQM of the final level", "95% bootstrap CI", "Mean", "Median"]
@@ -903,6 +959,8 @@ def report(args: Args) -> list[Path]:
     if any(env == "gridworld" for env, _ in groups):
         tables["rescue"] = rescue_table(groups, opts)
     tables["comparison"] = comparison_table(groups, opts)
+    if (paired := paired_table(groups, opts)) is not None:
+        tables["paired"] = paired
     tables["aggregate"] = aggregate_table(groups, opts)
     for name, (md, header, rows) in tables.items():
         if incomplete:
