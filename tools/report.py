@@ -860,10 +860,12 @@ def ant_trajectories(plt, groups: dict):
         ax = axes[int(phase == "after")]
         ax.plot(xy[:, 0], xy[:, 1], color=METHOD_COLORS.get(m), ls=styles[i % len(styles)], lw=1.2, alpha=0.8,
                 label=f"{m}, run {i + 1}")  # fmt: skip
+    shared = {"MQF", "CA-MQF"} <= {p[0] for p in paths}  # a branch: one path before the malfunction
     for ax, phase in zip(axes, ("before", "after"), strict=True):
         ax.plot(0, 0, "ko", ms=4)
         ax.set_aspect("equal", adjustable="box")
-        ax.set(title=f"{phase} the malfunction", xlabel="x (m)")
+        note = "\n(MQF = CA-MQF, drawn underneath)" if shared and phase == "before" else ""
+        ax.set(title=f"{phase} the malfunction{note}", xlabel="x (m)")
     axes[0].set_ylabel("y (m)")
     axes[0].legend(fontsize=6, ncol=2)
     fig.tight_layout()
