@@ -41,8 +41,11 @@ Two signals:
   log q standardized as the score is, exceeds the other legs' median by CONFIRM_SPREAD (no refit explains
   a torque's noise). A rejected candidate restarts both statistics. A noise too weak to move the per-step
   spread CUSUM (its mean shift below k) still shifts a long window's mean: at every refit the latest
-  WINDOW_STEPS transitions are refitted and a leg whose spread shift exceeds WINDOW_SPREAD is the alarm
-  ("window"); the window is long enough that a collapsing gait's healthy legs stay below it.
+  WINDOW_STEPS transitions are refitted, and a leg whose spread shift exceeds WINDOW_SPREAD in WINDOW_REPEATS
+  successive refits' windows is the alarm ("window"). While a leg's first window waits for its successor the
+  model is not refitted, so the second window is judged by the model that flagged the first (a refit would
+  learn part of the noise); a collapsing gait's odd window has no successor above the threshold, a noisy
+  leg's has.
 * team return (``ReturnDetector``): a one-sided CUSUM of the episodic team return's standardized drop
   below its running mean, in units of its running mean absolute deviation (exponential averages) and capped
   at 3, S <- max(0, S + min((mean - R) / spread, 3) - k). It times a drop; the agent it names is the one
@@ -67,8 +70,9 @@ FIT_WINDOW, FIT_MARGIN, REFIT_EVERY = 10_000, 2_000, 50
 CONFIRM_STEPS, CONFIRM_GAIN, CONFIRM_SPREAD = 1_000, 0.4, 0.6
 # Every refit first tests the replay's latest WINDOW_STEPS transitions, refitted, for a leg whose spread shift
 # exceeds WINDOW_SPREAD: a noisy torque too weak to drive the per-step spread CUSUM over h
-# [chosen on seed 2's replay and policy, max target: docs/detection.md].
-WINDOW_STEPS, WINDOW_SPREAD = 2_000, 0.4
+# [chosen on seed 2's replay and policy, max target: docs/detection.md]; the alarm needs WINDOW_REPEATS
+# successive windows of one leg over it [chosen on seed 3's gait collapse, top-mean target: docs/detection.md].
+WINDOW_STEPS, WINDOW_SPREAD, WINDOW_REPEATS = 2_000, 0.4, 2
 
 
 class MoveDetector:
@@ -149,15 +153,18 @@ class DynamicsDetector:
     def __init__(self, n_agents: int, threshold: float, slack: float = 0.5, ridge: float = 1e-2,
                  confirm_steps: int | None = None, confirm_gain: float | None = None,
                  confirm_spread: float | None = None, window_steps: int | None = None,
-                 window_spread: float | None = None):  # fmt: skip
+                 window_spread: float | None = None, window_repeats: int | None = None):  # fmt: skip
         """confirm_* and window_*: None reads the module's CONFIRM_* and WINDOW_*; confirm_steps 0 makes every
-        crossing an alarm at once, window_steps 0 turns the window test off."""
+        crossing an alarm at once, window_steps 0 turns the window test off, window_repeats 1 makes one window
+        over window_spread the alarm."""
         self.n_agents, self.threshold, self.slack, self.ridge = n_agents, threshold, slack, ridge
         self.confirm_steps = CONFIRM_STEPS if confirm_steps is None else confirm_steps
         self.confirm_gain = CONFIRM_GAIN if confirm_gain is None else confirm_gain
         self.confirm_spread = CONFIRM_SPREAD if confirm_spread is None else confirm_spread
         self.window_steps = WINDOW_STEPS if window_steps is None else window_steps
         self.window_spread = WINDOW_SPREAD if window_spread is None else window_spread
+        self.window_repeats = WINDOW_REPEATS if window_repeats is None else window_repeats
+        self.window_flag = None  # (step, agent, windows over window_spread so far): a leg's windows in a row
         self.fitted_episode = None  # the episode of the last refit (a resumed run does not test its window twice)
         self.model = None  # (n_agents, obs_dim + act_dim + 1, obs_dim), set by fit()
         self.noise = None  # (n_agents, obs_dim): the model's error variance per observation entry
@@ -239,16 +246,26 @@ class DynamicsDetector:
 
     def window_test(self, obs, actions, next_obs) -> np.ndarray | None:
         """The slow spread test on the latest transitions (n_agents, window_steps, .): refitted, a watched leg
-        whose spread shift (refit_evidence) exceeds window_spread is the alarm, score "window", with its shift
-        as the confirmation. Returns the shifts (None: skipped, while a crossing or a candidate stands)."""
+        whose spread shift (refit_evidence) exceeds window_spread is flagged; its window_repeats-th window in a
+        row over it is the alarm, score "window", at the first window's step, the last shift as the
+        confirmation. A flagged leg's next window below it rejects the flag (another leg over it starts its
+        own). Returns the shifts (None: skipped, while a crossing or a candidate stands)."""
         watched = self.watched()
         if self.model is None or self.crossed_at is not None or self.candidate is not None or not watched:
             return None
         shift = self.refit_evidence(obs, actions, next_obs)[1]
-        agent = max(watched, key=lambda i: shift[i])
-        if shift[agent] > self.window_spread:
-            self.crossed_at, self.crossed_by, self.crossed_score = self.steps, agent, "window"
-            self.confirmation = round(float(shift[agent]), 3)
+        if self.window_flag is not None and shift[self.window_flag[1]] > self.window_spread:
+            at, agent, count = self.window_flag
+            self.window_flag = (at, agent, count + 1)
+        else:
+            if self.window_flag is not None:  # a one-off window: the policy's odd states, not a noisy leg
+                self.rejected, self.window_flag = self.rejected + 1, None
+            agent = max(watched, key=lambda i: shift[i])
+            if shift[agent] > self.window_spread:
+                self.window_flag = (self.steps, agent, 1)
+        if self.window_flag is not None and self.window_flag[2] >= self.window_repeats:
+            self.crossed_at, self.crossed_by, self.crossed_score = self.window_flag[0], self.window_flag[1], "window"
+            self.confirmation, self.window_flag = round(float(shift[self.window_flag[1]]), 3), None
         return shift
 
     def fit(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> None:
@@ -297,13 +314,13 @@ class DynamicsDetector:
 
     def forget(self, agent: int) -> None:
         MoveDetector.forget(self, agent)
-        self.spread_stat, self.candidate, self.window = [0.0] * self.n_agents, None, []
+        self.spread_stat, self.candidate, self.window, self.window_flag = [0.0] * self.n_agents, None, [], None
 
     def restart(self) -> None:
         """Both statistics back to 0, no crossing and no candidate (after a rejected candidate; the offline
         probes, after each alarm they count)."""
         self.stat, self.spread_stat, self.crossed_at, self.crossed_by = [0.0] * self.n_agents, [0.0] * self.n_agents, None, None  # fmt: skip
-        self.candidate, self.window = None, []
+        self.candidate, self.window = None, []  # a window flag stands: a rejected crossing says nothing of it
 
     def state_dict(self) -> dict:
         fitted = self.model is not None
@@ -313,6 +330,7 @@ class DynamicsDetector:
                 "spread_stat": list(self.spread_stat), "candidate": self.candidate, "rejected": self.rejected,
                 "window": [[part.tolist() for part in step] for step in self.window],
                 "confirmation": self.confirmation, "fitted_episode": self.fitted_episode,
+                "window_flag": self.window_flag,
                 "crossed_at": self.crossed_at, "crossed_by": self.crossed_by, "crossed_score": self.crossed_score,
                 "ignored": list(self.ignored)}  # fmt: skip
 
@@ -328,6 +346,8 @@ class DynamicsDetector:
         self.window = [tuple(np.array(part) for part in step) for step in state.get("window", [])]
         self.rejected, self.confirmation = state.get("rejected", 0), state.get("confirmation")
         self.fitted_episode = state.get("fitted_episode")
+        flag = state.get("window_flag")  # older checkpoints: no window flagged
+        self.window_flag = None if flag is None else tuple(flag)
         self.crossed_score = state.get("crossed_score")
         self.steps, self.crossed_at, self.crossed_by = state["steps"], state["crossed_at"], state["crossed_by"]
         self.ignored = list(state.get("ignored", []))
@@ -424,7 +444,8 @@ def refit(detector: Detector, memory, episode: int) -> None:
     """The Ant scripts' call at every episode's end: (re)fit the DynamicsDetector on the replay memory
     (arrays (n_agents, capacity, dim), circular at memory.pos) when due and the memory is long enough, after
     the window test on its latest window_steps transitions (once per episode: a resumed run's call repeats
-    nothing)."""
+    nothing). While the window test has a leg flagged the model stands, so its next window meets the same
+    model."""
     moves, needed = detector.moves, FIT_WINDOW + FIT_MARGIN
     if memory.size < needed or (moves.model is not None and episode % REFIT_EVERY) or moves.fitted_episode == episode:
         return
@@ -432,5 +453,7 @@ def refit(detector: Detector, memory, episode: int) -> None:
         latest = (memory.pos - moves.window_steps + np.arange(moves.window_steps)) % memory.capacity
         moves.window_test(memory.obs[:, latest], memory.actions[:, latest], memory.next_obs[:, latest])
     moves.fitted_episode = episode
+    if moves.window_flag is not None:
+        return
     idx = (memory.pos - needed + np.arange(FIT_WINDOW)) % memory.capacity  # oldest first, margin left out
     moves.fit(memory.obs[:, idx], memory.actions[:, idx], memory.next_obs[:, idx])

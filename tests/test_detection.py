@@ -243,38 +243,69 @@ class Memory:
 @pytest.mark.parametrize("noisy", [False, True])
 def test_the_window_test_names_a_noise_too_weak_for_the_spread_cusum(noisy):
     """Agent 1's torque gets a noise of std 0.04: over WINDOW_STEPS steps its spread CUSUM does not reach h
-    (the mean shift per step is below the slack), but at the next refit (detection.refit, every REFIT_EVERY
-    episodes) the window test refits the latest WINDOW_STEPS steps, finds its spread shift above
-    WINDOW_SPREAD and the detector's alarm names it (score "window"). Healthy legs: no alarm. A second call at
-    the same episode (a resumed run) tests nothing again; window_steps=0 is the detector without the test."""
+    (the mean shift per step is below the slack), but the window test at the next refit (detection.refit,
+    every REFIT_EVERY episodes) refits the latest WINDOW_STEPS steps and flags its spread shift above
+    WINDOW_SPREAD; the model then stands, and the next refit's window, noisy again, makes the alarm (score
+    "window", at the first window's step). Healthy legs: no flag, no alarm, refitted each time. A second
+    call at the same episode (a resumed run) tests nothing again; window_steps=0 is the detector without the
+    test, window_repeats=1 alarms at the first window."""
     rng = np.random.default_rng(4)
     gains = rng.normal(size=(4, 2, 5))
     memory = Memory(4, 20_000, 5, 2)
     memory.add(synthetic_legs(rng, gains, detection.FIT_WINDOW + detection.FIT_MARGIN))
     detectors = [detection.DynamicsDetector(4, threshold=20.0, window_steps=w) for w in (None, 0)]
+    detectors.append(detection.DynamicsDetector(4, threshold=20.0, window_repeats=1))
     team = [detection.Detector("behaviour", ["a", "b", "c", "d"], 0, 0, 20.0, 30.0, moves=d) for d in detectors]
     for d in team:
         detection.refit(d, memory, 0)  # the first fit: no model yet, so no window to test
-    steps = synthetic_legs(rng, gains, detection.WINDOW_STEPS, noisy=1 if noisy else None, std=0.04)
-    memory.add(steps)
-    for d in team:
-        feed(d.moves, steps)
-        assert d.moves.crossed_at is None and d.moves.candidate is None and max(d.moves.spread_stat) < 20
-        assert d.episode_end(0.0, 49, 0) is None
-        model = d.moves.model.copy()
-        detection.refit(d, memory, detection.REFIT_EVERY)
-        assert not np.array_equal(model, d.moves.model)  # refitted after the test
-    alarm = team[0].episode_end(0.0, detection.REFIT_EVERY + 1, 0)
-    if noisy:
-        assert alarm["agent"] == "b" and alarm["score"] == "window"
-        assert alarm["confirmation"] > detection.WINDOW_SPREAD
-    else:
-        assert alarm is None
-    assert team[1].episode_end(0.0, detection.REFIT_EVERY + 1, 0) is None  # no window test
+    for refit in (1, 2):
+        steps = synthetic_legs(rng, gains, detection.WINDOW_STEPS, noisy=1 if noisy else None, std=0.04)
+        memory.add(steps)
+        for d in team:
+            if d.alarm is not None:
+                continue
+            feed(d.moves, steps)
+            assert d.moves.crossed_at is None and d.moves.candidate is None and max(d.moves.spread_stat) < 20
+            assert d.episode_end(0.0, refit * detection.REFIT_EVERY - 1, 0) is None
+            model = d.moves.model.copy()
+            detection.refit(d, memory, refit * detection.REFIT_EVERY)
+            held = noisy and d is team[0] and refit == 1  # flagged: the model waits for the next window
+            assert np.array_equal(model, d.moves.model) == held
+            alarm = d.episode_end(0.0, refit * detection.REFIT_EVERY + 1, 0)
+            if noisy and d is not team[1] and refit == (1 if d is team[2] else 2):
+                assert alarm["agent"] == "b" and alarm["score"] == "window"
+                assert alarm["confirmation"] > detection.WINDOW_SPREAD
+                assert alarm["crossed_at_step"] == detection.WINDOW_STEPS  # the first window's step
+            else:
+                assert alarm is None
+                assert (d.moves.window_flag is not None) == held
+            if held:  # a checkpoint while the flag waits: the resumed detector carries it
+                restored = detection.DynamicsDetector(4, threshold=20.0)
+                restored.load_state_dict(json.loads(json.dumps(d.moves.state_dict())))
+                assert restored.window_flag == (detection.WINDOW_STEPS, 1, 1)
     team[0].moves.restart()
     model = team[0].moves.model.copy()
-    detection.refit(team[0], memory, detection.REFIT_EVERY)  # as a run resumed at this episode calls it
+    detection.refit(team[0], memory, 2 * detection.REFIT_EVERY)  # as a run resumed at this episode calls it
     assert team[0].moves.crossed_at is None and np.array_equal(model, team[0].moves.model)
+
+
+def test_a_one_off_window_is_rejected_by_the_next():
+    """One noisy window (a collapsing gait's odd states, say) flags agent 2; the next window, healthy, rejects
+    the flag (counted), raises no alarm, and the model is refitted again."""
+    rng = np.random.default_rng(5)
+    gains = rng.normal(size=(4, 2, 5))
+    memory = Memory(4, 20_000, 5, 2)
+    memory.add(synthetic_legs(rng, gains, detection.FIT_WINDOW + detection.FIT_MARGIN))
+    team = detection.Detector("behaviour", ["a", "b", "c", "d"], 0, 0, 20.0, 30.0,
+                              moves=detection.DynamicsDetector(4, threshold=20.0))  # fmt: skip
+    detection.refit(team, memory, 0)
+    for refit, noisy in ((1, 2), (2, None)):
+        memory.add(synthetic_legs(rng, gains, detection.WINDOW_STEPS, noisy=noisy, std=0.08))
+        model = team.moves.model.copy()
+        detection.refit(team, memory, refit * detection.REFIT_EVERY)
+        assert team.episode_end(0.0, refit * detection.REFIT_EVERY + 1, 0) is None
+        assert np.array_equal(model, team.moves.model) == (refit == 1)
+    assert team.moves.window_flag is None and team.moves.rejected == 1
 
 
 @pytest.mark.parametrize(
@@ -547,6 +578,16 @@ def test_the_detection_probe_reads_real_checkpoints_and_refuses_others(monkeypat
                                          tile=True)  # fmt: skip
     assert tiled["window_tests"] >= 1 and len(tiled["window_max_shift"]) == 4
     assert tiled["tiled_windows"]["windows"] >= tiled["window_tests"] and tiled["tiled_windows"]["steps"] == 40
+    assert (
+        tiled["window_repeats"] == detection.WINDOW_REPEATS
+        and 0 <= tiled["windows_over_threshold"] <= tiled["window_tests"]
+    )
+    json.dumps([policy, replay, healthy, tiled])  # what --out writes: plain types only
+    monkeypatch.setattr(detection, "WINDOW_SPREAD", -1e9)  # every window over it: the second window names its leg
+    flagged = detection_probe.probe_policy(point, 1, 1, "agent_1", 20, window_steps=40)["window"]
+    assert all(w["named"] is not None and "spread_shift_2" in w for w in flagged.values())
+    assert "spread_shift_2" not in detection_probe.probe_policy(point, 1, 1, "agent_1", 20, window_steps=40,
+                                                                window_repeats=1)["window"]["healthy"]  # fmt: skip
     torch.save({"script": "maddpg.py", "format": 3, "memory": {}}, tmp_path / "other.pt")
     for path, message in (("other.pt", "is from maddpg.py format 3"), ("none.pt", "no file at none.pt")):
         proc = subprocess.run([sys.executable, os.path.join(REPO, "tools", "detection_probe.py"), "policy", path],

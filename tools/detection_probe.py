@@ -15,8 +15,10 @@ max_episode_steps steps) replayed over a checkpoint's replay memory that spans t
 (the global step of the run's "before" test row): false alarms before it, the first alarm after it; without
 --failure-step (a malfunction.pt: its replay is all healthy) the false alarms only, and the global steps at
 which they fire. Both also run the window test (detection.refit's, before each refit): policy on the first
---window-steps steps of healthy play and of a noisy leg (std 0.5 and 0.4), replay before each refit as the
-scripts do (--tile-windows: on every window too).
+--window-steps steps of healthy play and of a noisy leg (std 0.5 and 0.4), then (with --window-repeats > 1,
+after every mode's first window) on the next windows of each against the same model, as a flagged leg's next
+refit meets it; replay before each refit as the scripts do, the model standing while a leg is flagged
+(--tile-windows: on every window too).
 Files load with torch.load(weights_only=True); a file of another script or format is a one-line error.
 """
 
@@ -93,7 +95,8 @@ def refit_evidence(detector: detection.DynamicsDetector, agents: list[str], step
 
 
 def probe_policy(saved: dict, healthy_episodes: int, failure_episodes: int, agent: str, threshold: float,
-                 confirm_steps: int | None = None, window_steps: int | None = None) -> dict:  # fmt: skip
+                 confirm_steps: int | None = None, window_steps: int | None = None,
+                 window_repeats: int | None = None) -> dict:  # fmt: skip
     fields = {f.name for f in dataclasses.fields(qf_script.Args)}
     args = qf_script.Args(**{k: v for k, v in saved["args"].items() if k in fields})
     env = qf_script.make_env(args)
@@ -102,7 +105,7 @@ def probe_policy(saved: dict, healthy_episodes: int, failure_episodes: int, agen
     qf.load_state_dict(saved["nets"]["qf"])
     rng, generator = np.random.default_rng(args.seed), torch.Generator().manual_seed(args.seed)
     detector = detection.DynamicsDetector(env.n_agents, threshold, confirm_steps=confirm_steps,
-                                          window_steps=window_steps)  # fmt: skip
+                                          window_steps=window_steps, window_repeats=window_repeats)  # fmt: skip
     replay = chronological(saved["memory"])
     end = replay["obs"].shape[1] - detection.FIT_MARGIN
     detector.fit(*(replay[k][:, end - detection.FIT_WINDOW : end] for k in ("obs", "actions", "next_obs")))
@@ -145,25 +148,45 @@ def probe_policy(saved: dict, healthy_episodes: int, failure_episodes: int, agen
                     "by": first and first[2], "confirmation": first and detector.confirmation, "alarms": len(alarms),
                     "rejected": detector.rejected - rejected}  # fmt: skip
         out[key]["refit"] = refit_evidence(detector, env.agents, failed)
-    out["window"] = {}  # the scripts' window test (at a refit) on the first window_steps steps of each mode
+    out["window"], flags = {}, {}  # the scripts' window test (at a refit) on the first window_steps steps of each mode
     for key, mode, strength in (("healthy", None, None), *WINDOW_MODES) if detector.window_steps else ():
         detector.restart()
-        env.set_malfunction(agent, mode, strength=strength) if mode else env.set_malfunction(None)
-        parts = []
-        while sum(part[0].shape[1] for part in parts) < detector.window_steps:
-            parts.append(play(1, 30_000 + len(parts)))
-        env.set_malfunction(None)
-        steps = [np.concatenate(x, 1)[:, : detector.window_steps] for x in zip(*parts, strict=True)]
+        detector.window_flag = None
+        *steps, episodes = window(env, play, agent, mode, strength, detector.window_steps, 0)
         shift = detector.window_test(*steps)
         named = None if detector.crossed_at is None else env.agents[detector.crossed_by]
-        out["window"][key] = {"steps": detector.window_steps, "episodes": len(parts), "named": named,
+        out["window"][key] = {"steps": detector.window_steps, "episodes": episodes, "named": named,
                               "spread_shift": dict(zip(env.agents, np.round(shift, 3).tolist(), strict=True))}  # fmt: skip
+        flags[key] = detector.window_flag
+    for key, mode, strength in (("healthy", None, None), *WINDOW_MODES) if detector.window_steps else ():
+        for repeat in range(1, detector.window_repeats):  # a flagged leg's next windows, against the same model
+            if out["window"][key]["named"] is not None or flags[key] is None:
+                break
+            detector.restart()
+            detector.window_flag = flags[key]
+            *steps, _ = window(env, play, agent, mode, strength, detector.window_steps, repeat)
+            shift = detector.window_test(*steps)
+            out["window"][key]["named"] = None if detector.crossed_at is None else env.agents[detector.crossed_by]
+            out["window"][key][f"spread_shift_{repeat + 1}"] = dict(zip(env.agents, np.round(shift, 3).tolist(), strict=True))  # fmt: skip
+            flags[key] = detector.window_flag
     env.close()
     return out
 
 
+def window(env, play, agent: str, mode, strength, steps: int, repeat: int):
+    """The first `steps` steps of fresh play (one episode at a time, seeds 30000 + 1000 repeat on) with
+    `agent`'s leg in `mode` (None: healthy), and the episodes they took."""
+    env.set_malfunction(agent, mode, strength=strength) if mode else env.set_malfunction(None)
+    parts = []
+    while sum(part[0].shape[1] for part in parts) < steps:
+        parts.append(play(1, 30_000 + 1000 * repeat + len(parts)))
+    env.set_malfunction(None)
+    return *(np.concatenate(x, 1)[:, :steps] for x in zip(*parts, strict=True)), len(parts)
+
+
 def probe_replay(saved: dict, failure_step: int | None, threshold: float, confirm_steps: int | None = None,
-                 window_steps: int | None = None, tile: bool = False) -> dict:  # fmt: skip
+                 window_steps: int | None = None, tile: bool = False,
+                 window_repeats: int | None = None) -> dict:  # fmt: skip
     replay = chronological(saved["memory"])
     total = replay["obs"].shape[1]
     first_step = saved["loop"]["global_step"] - total  # the global step of the oldest transition
@@ -176,19 +199,23 @@ def probe_replay(saved: dict, failure_step: int | None, threshold: float, confir
         raise ValueError(f"--failure-step {failure_step} is not inside the replay (steps {first_step + needed} to "
                          f"{first_step + total - 1} can be probed)")  # fmt: skip
     detector = detection.DynamicsDetector(replay["obs"].shape[0], threshold, confirm_steps=confirm_steps,
-                                          window_steps=window_steps)  # fmt: skip
-    alarms, rejections, evidence, windows, tiled = [], [], [], [], []
+                                          window_steps=window_steps, window_repeats=window_repeats)  # fmt: skip
+    alarms, rejections, evidence, windows, tiled, over = [], [], [], [], [], 0
     for start in range(needed, total, every):
         if detector.window_steps:  # detection.refit: the latest window_steps steps, before the model is refitted
-            latest = slice(start - detector.window_steps, start)
+            latest, flag = slice(start - detector.window_steps, start), detector.window_flag
             shift = detector.window_test(*(replay[k][:, latest] for k in ("obs", "actions", "next_obs")))
             if shift is not None:
                 windows.append(shift)
+                if flag is not None and detector.window_flag != (flag[0], flag[1], flag[2] + 1) and detector.crossed_at is None:  # fmt: skip
+                    rejections.append((first_step + start - 1, flag[1], "window", round(float(shift[flag[1]]), 3)))
+                over += int(max(shift[i] for i in detector.watched()) > detector.window_spread)
             if detector.crossed_at is not None:
                 alarms.append((start - 1 - failure, detector.crossed_by, "window"))
                 detector.restart()
-        fit = slice(start - needed, start - detection.FIT_MARGIN)
-        detector.fit(*(replay[k][:, fit] for k in ("obs", "actions", "next_obs")))
+        if detector.window_flag is None:  # detection.refit: a flagged leg's next window meets the same model
+            fit = slice(start - needed, start - detection.FIT_MARGIN)
+            detector.fit(*(replay[k][:, fit] for k in ("obs", "actions", "next_obs")))
         chunk = slice(start, min(start + every, total))
         step = detector.window_steps if tile else 0  # 0: no tiling
         for w in range(start, chunk.stop - step + 1, step) if step else ():
@@ -219,6 +246,7 @@ def probe_replay(saved: dict, failure_step: int | None, threshold: float, confir
     out["alarm_refits"] = evidence  # (global step, agent, score, gain ratio, spread shift) after each alarm
     if windows:  # the window tests' spread shifts, per leg: their largest (how close a healthy leg came)
         out["window_tests"], out["window_max_shift"] = len(windows), np.round(np.max(windows, 0), 3).tolist()
+        out["window_repeats"], out["windows_over_threshold"] = detector.window_repeats, over
     if tiled:  # every window of the replay, not only the one before each refit: how often a leg passes the test
         out["tiled_windows"] = {"steps": detector.window_steps, "windows": len(tiled),
                                 "max_shift": np.round(np.max(tiled, 0), 3).tolist(),
@@ -240,21 +268,23 @@ def main() -> None:
                         help="steps after an effect crossing that confirm it (0: every crossing is an alarm)")  # fmt: skip
     parser.add_argument("--window-steps", type=int, default=detection.WINDOW_STEPS,
                         help="the window test's length (0: no window test, the detector as before it)")  # fmt: skip
+    parser.add_argument("--window-repeats", type=int, default=detection.WINDOW_REPEATS,
+                        help="successive windows of one leg over the threshold that make the alarm (1: one window)")  # fmt: skip
     parser.add_argument("--tile-windows", action="store_true", help="replay: also test every --window-steps "
                         "window of the replay against the model of its refit period (the test's false-alarm odds)")  # fmt: skip
     parser.add_argument("--out", help="also write the numbers to this JSON file")
     cli = parser.parse_args()
     try:
-        if cli.threshold <= 0 or min(cli.healthy_episodes, cli.failure_episodes) < 1 or min(cli.confirm_steps, cli.window_steps) < 0:  # fmt: skip
-            raise ValueError("--threshold must be > 0, the episode counts >= 1, --confirm-steps and "
-                             "--window-steps >= 0")  # fmt: skip
+        if cli.threshold <= 0 or min(cli.healthy_episodes, cli.failure_episodes) < 1 or min(cli.confirm_steps, cli.window_steps) < 0 or cli.window_repeats < 1:  # fmt: skip
+            raise ValueError("--threshold must be > 0, the episode counts and --window-repeats >= 1, "
+                             "--confirm-steps and --window-steps >= 0")  # fmt: skip
         saved = load(cli.path)
         if cli.kind == "policy":
             result = probe_policy(saved, cli.healthy_episodes, cli.failure_episodes, cli.agent, cli.threshold,
-                                  cli.confirm_steps, cli.window_steps)  # fmt: skip
+                                  cli.confirm_steps, cli.window_steps, cli.window_repeats)  # fmt: skip
         else:
             result = probe_replay(saved, cli.failure_step, cli.threshold, cli.confirm_steps, cli.window_steps,
-                                  cli.tile_windows)  # fmt: skip
+                                  cli.tile_windows, cli.window_repeats)  # fmt: skip
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
