@@ -203,11 +203,12 @@ def probe_replay(saved: dict, failure_step: int | None, threshold: float, confir
     alarms, rejections, evidence, windows, tiled, over = [], [], [], [], [], 0
     for start in range(needed, total, every):
         if detector.window_steps:  # detection.refit: the latest window_steps steps, before the model is refitted
-            latest, flag = slice(start - detector.window_steps, start), detector.window_flag
+            latest = slice(start - detector.window_steps, start)
+            flag, rejected = detector.window_flag, detector.rejected
             shift = detector.window_test(*(replay[k][:, latest] for k in ("obs", "actions", "next_obs")))
             if shift is not None:
                 windows.append(shift)
-                if flag is not None and detector.window_flag != (flag[0], flag[1], flag[2] + 1) and detector.crossed_at is None:  # fmt: skip
+                if detector.rejected > rejected:  # the flagged leg's next window fell below the threshold
                     rejections.append((first_step + start - 1, flag[1], "window", round(float(shift[flag[1]]), 3)))
                 over += int(max(shift[i] for i in detector.watched()) > detector.window_spread)
             if detector.crossed_at is not None:

@@ -686,7 +686,7 @@ def paired_by_eval(a: Run, b: Run, key: str) -> dict:
     return out
 
 
-def paired_table(groups: dict, opts: dict) -> tuple[str, list[str], list[list]] | None:
+def paired_table(groups: dict) -> tuple[str, list[str], list[list]] | None:
     """Where a method has fewer than PER_SEED_BELOW seeds: per seed, A against B paired by eval episode after
     the malfunction (None: every method has enough seeds for the comparison table)."""
     header = ["A vs B", "Env", "Seed", "Metric", "final test A − B", "evals (A ahead)", "mean A − B over evals",
@@ -961,7 +961,7 @@ def report(args: Args) -> list[Path]:
     if any(env == "gridworld" for env, _ in groups):
         tables["rescue"] = rescue_table(groups, opts)
     tables["comparison"] = comparison_table(groups, opts)
-    if (paired := paired_table(groups, opts)) is not None:
+    if (paired := paired_table(groups)) is not None:
         tables["paired"] = paired
     tables["aggregate"] = aggregate_table(groups, opts)
     for name, (md, header, rows) in tables.items():
