@@ -61,6 +61,14 @@ def test_cells_counts_and_the_papers_picture(tmp_path):
     assert versus["0.0001"]["ca_first_rescue_median"] == "20" and versus["0.0001"]["vdn_first_rescue_median"] == "50"
     assert float(versus["0.0001"]["mann_whitney_p"]) < 0.05
     assert (tmp_path / "out" / "fig_sensitivity.png").stat().st_size > 1000
+    pooled = {r["pairs_of"]: r for r in csv_rows(tmp_path / "out" / "pooled.csv")}
+    every = pooled["every cell"]  # 8 pairs: CA-VDN alone rescues in 3 (lr 1e-3 seeds 1-3), both in 5
+    assert [every[k] for k in ("pairs", "both", "ca_only", "vdn_only", "neither")] == ["8", "5", "3", "0", "0"]
+    assert float(every["mcnemar_p"]) == pytest.approx(2 * 0.5**3)  # 3 discordant pairs, all one way
+    assert (every["ca_first"], every["vdn_first"], every["ties"]) == ("8", "0", "0")  # 110-140 against 150/never
+    assert float(every["sign_p"]) == pytest.approx(2 * 0.5**8)
+    other = pooled["the non-default cells"]  # lr 1e-4, squared, push 1 is the default cell
+    assert other["pairs"] == "4" and float(other["sign_p"]) == pytest.approx(2 * 0.5**4)
 
 
 def csv_rows(path):
@@ -105,3 +113,16 @@ def test_a_vdn_that_lost_the_optimum_before_the_malfunction_is_not_the_papers_co
     (versus,) = csv_rows(tmp_path / "out" / "versus.csv")
     assert versus["vdn_collapses"] == "False" and versus["paper_picture"] == "False"
     assert "| lr 0.001, squared, push 1 | VDN | 3 | 0/3 " in (tmp_path / "out" / "sensitivity.md").read_text()
+
+
+def test_pairs_tie_when_neither_or_both_rescue_at_the_same_eval():
+    sys.path.insert(0, str(ROOT / "tools"))
+    from sensitivity import paired_outcomes
+
+    nan = float("nan")
+    out = lambda seed, rescued, first: {"seed": seed, "rescued": rescued, "first_rescue": first, "before": 24.0}  # noqa: E731
+    cells = {(1e-3, "squared", 1.0): {"CA-VDN": [out(1, False, nan), out(2, True, 50.0), out(3, False, 90.0)],
+                                      "VDN": [out(1, False, nan), out(2, True, 50.0), out(3, True, 40.0), out(4, True, 1.0)]}}  # fmt: skip
+    o = paired_outcomes(cells)  # seed 4 has no CA-VDN run: unpaired, left out
+    assert (o["pairs"], o["both"], o["ca_only"], o["vdn_only"], o["neither"]) == (3, 1, 0, 1, 1)
+    assert (o["ca_first"], o["vdn_first"], o["ties"]) == (0, 1, 2) and o["sign_p"] == 1.0 and o["mcnemar_p"] == 1.0

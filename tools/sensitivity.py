@@ -12,6 +12,11 @@ groups them into cells by (learning rate, TD loss, push reward) and method (IDQN
                         rescue censored) and the share of post-malfunction evals with the rescue;
   versus.md/.csv        per cell, CA-VDN against VDN: both rescue counts, Fisher's exact p, the medians of
                         the first rescue and a Mann-Whitney p on it (never = later than every run that did);
+  pooled.md/.csv        CA-VDN against VDN over all cells at once, paired by (cell, seed): the two methods share
+                        a seed's pre-malfunction run, so each pair differs only in the graph after it; the
+                        rescue at the end (exact McNemar test on the discordant pairs) and which method
+                        rescued first (sign test, ties left out), for every cell, the non-default cells (a
+                        check of the default cell's finding on other settings) and the healthy starts;
   fig_sensitivity.png   a heat-map of the rescue rate, cells by method, annotated k/n and median.
 A cell reproduces the paper's qualitative picture when most VDN runs collapse after the malfunction (their
 before-test team return >= 0, the final one < 0; a run already below 0 before it lost the optimum before
@@ -163,6 +168,51 @@ def tables(cells: dict):
     return (md, cols, csv_rows), (vs_md, vs_cols, vs_csv)
 
 
+def paired_outcomes(cells: dict, keep=lambda cell, pair: True) -> dict:
+    """Pair CA-VDN and VDN runs by (cell, seed) and count, over the pairs that `keep` selects, the rescue at
+    the end (both, CA-VDN only, VDN only, neither) and who rescued first (a run that never did is later than
+    one that did; two that never did, or did at the same eval, tie), with an exact McNemar p (a two-sided
+    binomial test on the discordant pairs) and a sign test p on the first rescue."""
+    n = both = ca_only = vdn_only = ca_first = vdn_first = 0
+    for cell, methods in cells.items():
+        vdn = {o["seed"]: o for o in methods.get("VDN", [])}
+        for ca in methods.get("CA-VDN", []):
+            v = vdn.get(ca["seed"])
+            if v is None or not keep(cell, (ca, v)):
+                continue
+            n += 1
+            both, ca_only = both + (ca["rescued"] and v["rescued"]), ca_only + (ca["rescued"] and not v["rescued"])
+            vdn_only += v["rescued"] and not ca["rescued"]
+            t_ca, t_vdn = (math.inf if math.isnan(o["first_rescue"]) else o["first_rescue"] for o in (ca, v))
+            ca_first, vdn_first = ca_first + (t_ca < t_vdn), vdn_first + (t_vdn < t_ca)
+    binomial = lambda k, m: float(stats.binomtest(k, m).pvalue) if m else 1.0  # noqa: E731
+    return {"pairs": n, "both": both, "ca_only": ca_only, "vdn_only": vdn_only, "neither": n - both - ca_only - vdn_only,
+            "mcnemar_p": binomial(ca_only, ca_only + vdn_only), "ca_first": ca_first, "vdn_first": vdn_first,
+            "ties": n - ca_first - vdn_first, "sign_p": binomial(ca_first, ca_first + vdn_first)}  # fmt: skip
+
+
+def pooled_table(cells: dict):
+    default = tuple(DEFAULTS.values())
+    subsets = [("every cell", lambda cell, pair: True),
+               ("the non-default cells", lambda cell, pair: cell != default),
+               ("healthy before the malfunction (before-test >= 0)", lambda cell, pair: pair[0]["before"] >= 0)]  # fmt: skip
+    header = ["Pairs", "n", "Rescued at the end: both / CA-VDN only / VDN only / neither", "McNemar p",
+              "First to rescue: CA-VDN / VDN / tie", "Sign test p"]  # fmt: skip
+    rows, csv_rows = [], []
+    for name, keep in subsets:
+        o = paired_outcomes(cells, keep)
+        rows.append([name, o["pairs"], f"{o['both']} / {o['ca_only']} / {o['vdn_only']} / {o['neither']}",
+                     f"{o['mcnemar_p']:.2g}", f"{o['ca_first']} / {o['vdn_first']} / {o['ties']}", f"{o['sign_p']:.2g}"])  # fmt: skip
+        csv_rows.append([name, *o.values()])
+    note = ("A pair is one seed of one cell run with both graphs: VDN and CA-VDN share that seed's training up to "
+            "the malfunction (their before-tests are identical), so the pair isolates the graph. Exact McNemar: "
+            "two-sided binomial test of the discordant pairs (CA-VDN only against VDN only); sign test: the same "
+            "on who rescued first, ties left out. Cells are pooled, so this asks whether CA-VDN is ahead across "
+            "settings, not in any one of them.")  # fmt: skip
+    md = "\n\n".join(["**CA-VDN against VDN, all cells pooled, paired by seed.**", md_table(header, rows), note])
+    return md, ["pairs_of", *paired_outcomes({}).keys()], csv_rows
+
+
 def heat_map(cells: dict, path: Path) -> None:
     import matplotlib
 
@@ -200,7 +250,8 @@ def main(args: Args) -> list[Path]:
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written = []
-    for name, (md, header, rows) in zip(("sensitivity", "versus"), tables(cells), strict=True):
+    for name, (md, header, rows) in zip(("sensitivity", "versus", "pooled"), (*tables(cells), pooled_table(cells)),
+                                        strict=True):  # fmt: skip
         (out / f"{name}.md").write_text(md + "\n")
         write_csv(out / f"{name}.csv", header, rows)
         written += [out / f"{name}.md", out / f"{name}.csv"]
