@@ -67,6 +67,8 @@ def test_cells_counts_and_the_papers_picture(tmp_path):
     assert float(every["mcnemar_p"]) == pytest.approx(2 * 0.5**3)  # 3 discordant pairs, all one way
     assert (every["ca_first"], every["vdn_first"], every["ties"]) == ("8", "0", "0")  # 110-140 against 150/never
     assert float(every["sign_p"]) == pytest.approx(2 * 0.5**8)
+    assert (every["ca_only_collapsed"], every["vdn_only_collapsed"]) == ("0", "3")  # VDN's -40 at lr 1e-3
+    assert float(every["collapse_mcnemar_p"]) == pytest.approx(2 * 0.5**3)
     other = pooled["the non-default cells"]  # lr 1e-4, squared, push 1 is the default cell
     assert other["pairs"] == "4" and float(other["sign_p"]) == pytest.approx(2 * 0.5**4)
 
@@ -120,9 +122,13 @@ def test_pairs_tie_when_neither_or_both_rescue_at_the_same_eval():
     from sensitivity import paired_outcomes
 
     nan = float("nan")
-    out = lambda seed, rescued, first: {"seed": seed, "rescued": rescued, "first_rescue": first, "before": 24.0}  # noqa: E731
+
+    def out(seed, rescued, first):
+        return {"seed": seed, "rescued": rescued, "first_rescue": first, "before": 24.0, "collapsed": not rescued}
+
     cells = {(1e-3, "squared", 1.0): {"CA-VDN": [out(1, False, nan), out(2, True, 50.0), out(3, False, 90.0)],
                                       "VDN": [out(1, False, nan), out(2, True, 50.0), out(3, True, 40.0), out(4, True, 1.0)]}}  # fmt: skip
     o = paired_outcomes(cells)  # seed 4 has no CA-VDN run: unpaired, left out
     assert (o["pairs"], o["both"], o["ca_only"], o["vdn_only"], o["neither"]) == (3, 1, 0, 1, 1)
     assert (o["ca_first"], o["vdn_first"], o["ties"]) == (0, 1, 2) and o["sign_p"] == 1.0 and o["mcnemar_p"] == 1.0
+    assert (o["ca_only_collapsed"], o["vdn_only_collapsed"]) == (1, 0)  # seed 3

@@ -170,10 +170,11 @@ def tables(cells: dict):
 
 def paired_outcomes(cells: dict, keep=lambda cell, pair: True) -> dict:
     """Pair CA-VDN and VDN runs by (cell, seed) and count, over the pairs that `keep` selects, the rescue at
-    the end (both, CA-VDN only, VDN only, neither) and who rescued first (a run that never did is later than
-    one that did; two that never did, or did at the same eval, tie), with an exact McNemar p (a two-sided
-    binomial test on the discordant pairs) and a sign test p on the first rescue."""
-    n = both = ca_only = vdn_only = ca_first = vdn_first = 0
+    the end (both, CA-VDN only, VDN only, neither), who rescued first (a run that never did is later than
+    one that did; two that never did, or did at the same eval, tie) and the collapse at the end (final team
+    return < 0: CA-VDN only, VDN only), with exact McNemar p's (two-sided binomial tests on the discordant
+    pairs) and a sign test p on the first rescue."""
+    n = both = ca_only = vdn_only = ca_first = vdn_first = ca_collapsed = vdn_collapsed = 0
     for cell, methods in cells.items():
         vdn = {o["seed"]: o for o in methods.get("VDN", [])}
         for ca in methods.get("CA-VDN", []):
@@ -183,12 +184,16 @@ def paired_outcomes(cells: dict, keep=lambda cell, pair: True) -> dict:
             n += 1
             both, ca_only = both + (ca["rescued"] and v["rescued"]), ca_only + (ca["rescued"] and not v["rescued"])
             vdn_only += v["rescued"] and not ca["rescued"]
+            ca_collapsed += ca["collapsed"] and not v["collapsed"]
+            vdn_collapsed += v["collapsed"] and not ca["collapsed"]
             t_ca, t_vdn = (math.inf if math.isnan(o["first_rescue"]) else o["first_rescue"] for o in (ca, v))
             ca_first, vdn_first = ca_first + (t_ca < t_vdn), vdn_first + (t_vdn < t_ca)
     binomial = lambda k, m: float(stats.binomtest(k, m).pvalue) if m else 1.0  # noqa: E731
     return {"pairs": n, "both": both, "ca_only": ca_only, "vdn_only": vdn_only, "neither": n - both - ca_only - vdn_only,
             "mcnemar_p": binomial(ca_only, ca_only + vdn_only), "ca_first": ca_first, "vdn_first": vdn_first,
-            "ties": n - ca_first - vdn_first, "sign_p": binomial(ca_first, ca_first + vdn_first)}  # fmt: skip
+            "ties": n - ca_first - vdn_first, "sign_p": binomial(ca_first, ca_first + vdn_first),
+            "ca_only_collapsed": ca_collapsed, "vdn_only_collapsed": vdn_collapsed,
+            "collapse_mcnemar_p": binomial(ca_collapsed, ca_collapsed + vdn_collapsed)}  # fmt: skip
 
 
 def pooled_table(cells: dict):
@@ -197,17 +202,19 @@ def pooled_table(cells: dict):
                ("the non-default cells", lambda cell, pair: cell != default),
                ("healthy before the malfunction (before-test >= 0)", lambda cell, pair: pair[0]["before"] >= 0)]  # fmt: skip
     header = ["Pairs", "n", "Rescued at the end: both / CA-VDN only / VDN only / neither", "McNemar p",
-              "First to rescue: CA-VDN / VDN / tie", "Sign test p"]  # fmt: skip
+              "First to rescue: CA-VDN / VDN / tie", "Sign test p",
+              "Collapsed at the end (return < 0): CA-VDN only / VDN only", "McNemar p (collapse)"]  # fmt: skip
     rows, csv_rows = [], []
     for name, keep in subsets:
         o = paired_outcomes(cells, keep)
         rows.append([name, o["pairs"], f"{o['both']} / {o['ca_only']} / {o['vdn_only']} / {o['neither']}",
-                     f"{o['mcnemar_p']:.2g}", f"{o['ca_first']} / {o['vdn_first']} / {o['ties']}", f"{o['sign_p']:.2g}"])  # fmt: skip
+                     f"{o['mcnemar_p']:.2g}", f"{o['ca_first']} / {o['vdn_first']} / {o['ties']}", f"{o['sign_p']:.2g}",
+                     f"{o['ca_only_collapsed']} / {o['vdn_only_collapsed']}", f"{o['collapse_mcnemar_p']:.2g}"])  # fmt: skip
         csv_rows.append([name, *o.values()])
     note = ("A pair is one seed of one cell run with both graphs: VDN and CA-VDN share that seed's training up to "
             "the malfunction (their before-tests are identical), so the pair isolates the graph. Exact McNemar: "
             "two-sided binomial test of the discordant pairs (CA-VDN only against VDN only); sign test: the same "
-            "on who rescued first, ties left out. Cells are pooled, so this asks whether CA-VDN is ahead across "
+            "on who rescued first, ties left out, and on the collapse at the end. Cells are pooled, so this asks whether CA-VDN is ahead across "
             "settings, not in any one of them.")  # fmt: skip
     md = "\n\n".join(["**CA-VDN against VDN, all cells pooled, paired by seed.**", md_table(header, rows), note])
     return md, ["pairs_of", *paired_outcomes({}).keys()], csv_rows
