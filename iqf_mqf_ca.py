@@ -157,8 +157,8 @@ class Args:
     exploration_noise: float = 0.05
     """standard deviation of the Gaussian noise added to the greedy action"""
     bf16: bool = False
-    """if toggled, run the learning update's network passes in bfloat16 autocast (faster on CPUs with bf16
-    units, see bench/; other numbers than fp32, so not the default)"""
+    """if toggled, the learning update's network passes run in bfloat16 autocast (faster with CPU bf16 units:
+    bench/; other numbers than fp32, so off; an MQF seed kept within fp32's spread: results/ablations/bf16)"""
 
 
 # EXPERIMENT SHELL: command line, run folder, checkpoints; the same in all four scripts (a reader may skip it).

@@ -26,7 +26,7 @@ def test_counts_ranks_and_expectations():
     assert (s["n"], s["inside"], s["below"], s["above"]) == (4, 2, 1, 1)
     assert s["mean_rank"] == pytest.approx((3 + 1 + 4 + 2) / 4)
     assert s["expected_inside"] == pytest.approx(0.5) and s["expected_rank"] == pytest.approx(2.5)
-    assert s["p"] == pytest.approx(1.0)  # 2 of 4 at rate 0.5
+    assert s["p"] == pytest.approx(11 / 16)  # P(at most 2 of 4 inside) at rate 0.5
 
 
 def test_the_cli_reads_unfinished_runs_and_stops_at_until(tmp_path):

@@ -487,6 +487,15 @@ def test_compare_lists_differing_options_final_levels_and_peak_td_loss(tmp_path)
     assert (fast["peak_td_mse_before"], fast["peak_td_mse_after"]) == (9e5, 20.0)  # split at the test's step
     assert (fast["peak_abs_q_taken"], fast["peak_grad_norm"]) == (80.0, 30.0)
     assert "| fast | ['agent_2@300'] | 0.001 |" in (runs / "compare.md").read_text()
+    (runs / "fast").rename(tmp_path / "fast")  # two folders pooled: each run's diagnostics from its own folder
+    other = tmp_path / "other"
+    other.mkdir()
+    (tmp_path / "fast").rename(other / "fast")
+    cmd = [*cmd[:3], str(runs), str(other), "--out-dir", str(tmp_path / "out"), "--final-k", "2"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    pooled = {r["run"]: r for r in read_csv(tmp_path / "out" / "compare.csv")}
+    assert set(pooled) == {"slow", "fast"} and float(pooled["fast"]["peak_td_loss"]) == 7e5
 
 
 def test_compare_without_runs_is_a_one_line_error(tmp_path):

@@ -2,12 +2,14 @@
 they reached (an ablation table; tools/report.py instead pools seeds of one method).
 
     python tools/compare.py --runs-dir results/ablations/ant_mqf_tau
+    python tools/compare.py --runs-dir results/ablations/bf16/runs results/ant_protocol/runs --include "ant__mqf*" \
+        --out-dir results/ablations/bf16                     # several folders are pooled
 
 Per run: the options whose values differ across the compared runs; the greedy test before the
 malfunction (team return, origin distance for the Ant); the mean of the last --final-k eval rows; and,
 where the run folder holds its TensorBoard events, the peaks of the learning diagnostics: the loss, the
 squared-error TD loss before and after the malfunction, |mean Q_tot| and the gradient norm (a diverging
-Q-function shows here first). Writes compare.md and compare.csv into --out-dir (default: --runs-dir).
+Q-function shows here first). Writes compare.md and compare.csv into --out-dir (default: the first --runs-dir).
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import csv
 import logging
 import math
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -31,10 +33,10 @@ IGNORED |= {"provenance", "keep_checkpoint", "branch_from", "malfunction_checkpo
 
 @dataclass
 class Args:
-    runs_dir: str = "runs"
-    """folder holding one sub-folder per run (config.json, eval.jsonl, summary.json)"""
+    runs_dir: list[str] = field(default_factory=lambda: ["runs"])
+    """folders holding one sub-folder per run (config.json, eval.jsonl, summary.json); several are pooled"""
     out_dir: str | None = None
-    """folder compare.md and compare.csv are written to (default: --runs-dir)"""
+    """folder compare.md and compare.csv are written to (default: the first --runs-dir)"""
     include: tuple[str, ...] = ("*",)
     """use only runs whose folder name matches one of these glob patterns"""
     final_k: int = 3
@@ -92,9 +94,12 @@ def fmt(x) -> str:
 def main(args: Args) -> None:
     if args.final_k < 1:
         raise ValueError(f"--final-k must be >= 1, got {args.final_k}")
-    runs, skipped = load_runs(Path(args.runs_dir), list(args.include), lambda m: print("warning:", m, file=sys.stderr))
+    runs, skipped, folder = [], [], {}
+    for d in args.runs_dir:
+        found, missing = load_runs(Path(d), list(args.include), lambda m: print("warning:", m, file=sys.stderr))
+        runs, skipped, folder = runs + found, skipped + missing, folder | {id(r): Path(d) / r.name for r in found}
     if not runs:
-        raise ValueError(f"no complete runs under {args.runs_dir}/ (incomplete: {', '.join(skipped)})")
+        raise ValueError(f"no complete runs under {', '.join(args.runs_dir)} (incomplete: {', '.join(skipped)})")
     keys = sorted({k for r in runs for k in r.config} - IGNORED)
     differing = [k for k in keys if len({repr(r.config.get(k)) for r in runs}) > 1]
     header = ["run", *differing, "before_team_return", "before_origin_distance"]
@@ -106,8 +111,8 @@ def main(args: Args) -> None:
                  for k in ("team_return", "origin_distance")]  # fmt: skip
         rows.append([r.name, *(r.config.get(k) for k in differing), before.get("team_return"),
                      before.get("origin_distance"), *final,
-                     *diagnostics(Path(args.runs_dir) / r.name, before.get("global_step")).values()])  # fmt: skip
-    out = Path(args.out_dir or args.runs_dir)
+                     *diagnostics(folder[id(r)], before.get("global_step")).values()])  # fmt: skip
+    out = Path(args.out_dir or args.runs_dir[0])
     out.mkdir(parents=True, exist_ok=True)
     md = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     md += ["| " + " | ".join(v if isinstance(v, str) else fmt(v) for v in row) + " |" for row in rows]

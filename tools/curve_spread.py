@@ -9,8 +9,10 @@ every run has, up to --until, and prints per metric: how many of the candidate's
 references' [min, max] at the same episode (k/n, Wilson 95%), how many below and above, and its mean rank
 among the runs at each eval (1 = lowest). If the candidate were one more reference seed (exchangeable with
 them), it would lie inside the range of m references with probability (m - 1) / (m + 1) and its mean rank
-would be (m + 2) / 2; the binomial p tests the first (evals are autocorrelated, so p is optimistic). The
-"test" rows at --until (the greedy test at the malfunction) are compared the same way.
+would be (m + 2) / 2. p: a one-sided binomial test that it lies inside less often than that (the question
+is whether it strays from the spread, not whether it keeps to its middle; evals are autocorrelated, so p
+is optimistic). The "test" rows up to --until (the greedy tests at the malfunction and at the end) are
+compared the same way.
 """
 
 from __future__ import annotations
@@ -60,7 +62,7 @@ def spread(candidate: dict[int, float], references: list[dict[int, float]]) -> d
     ranks = stats.rankdata(np.vstack([cand, ref]), axis=0)[0]
     n, m = len(episodes), len(references)
     inside = int(n - below.sum() - above.sum())
-    p = float(stats.binomtest(inside, n, (m - 1) / (m + 1)).pvalue)
+    p = float(stats.binomtest(inside, n, (m - 1) / (m + 1), alternative="less").pvalue)
     return {"n": n, "inside": inside, "below": int(below.sum()), "above": int(above.sum()),
             "expected_inside": (m - 1) / (m + 1), "p": p, "mean_rank": float(ranks.mean()),
             "expected_rank": (m + 2) / 2, "first": episodes[0], "last": episodes[-1]}  # fmt: skip
@@ -80,7 +82,7 @@ def main(args: Args) -> dict:
             lo, hi = wilson(s["inside"], s["n"])
             print(f"{kind} {metric}, episodes {s['first']}-{s['last']}: inside the references' range "
                   f"{s['inside']}/{s['n']} [{lo:.2f}, {hi:.2f}] (an exchangeable seed: {s['expected_inside']:.2f}, "
-                  f"binomial p = {s['p']:.2g}), below {s['below']}, above {s['above']}; mean rank "
+                  f"one-sided binomial p = {s['p']:.2g}), below {s['below']}, above {s['above']}; mean rank "
                   f"{s['mean_rank']:.2f} of {len(refs) + 1} (exchangeable: {s['expected_rank']:.2f})")  # fmt: skip
     return out
 
