@@ -213,9 +213,9 @@ def pooled_table(cells: dict):
         csv_rows.append([name, *o.values()])
     note = ("A pair is one seed of one cell run with both graphs: VDN and CA-VDN share that seed's training up to "
             "the malfunction (their before-tests are identical), so the pair isolates the graph. Exact McNemar: "
-            "two-sided binomial test of the discordant pairs (CA-VDN only against VDN only); sign test: the same "
-            "on who rescued first, ties left out, and on the collapse at the end. Cells are pooled, so this asks whether CA-VDN is ahead across "
-            "settings, not in any one of them.")  # fmt: skip
+            "two-sided binomial test of the discordant pairs (CA-VDN only against VDN only), for the rescue and "
+            "for the collapse at the end; sign test: the same on who rescued first, ties left out. Cells are "
+            "pooled, so this asks whether CA-VDN is ahead across settings, not in any one of them.")  # fmt: skip
     md = "\n\n".join(["**CA-VDN against VDN, all cells pooled, paired by seed.**", md_table(header, rows), note])
     return md, ["pairs_of", *paired_outcomes({}).keys()], csv_rows
 
