@@ -14,9 +14,10 @@ groups them into cells by (learning rate, TD loss, push reward) and method (IDQN
                         the first rescue and a Mann-Whitney p on it (never = later than every run that did);
   pooled.md/.csv        CA-VDN against VDN over all cells at once, paired by (cell, seed): the two methods share
                         a seed's pre-malfunction run, so each pair differs only in the graph after it; the
-                        rescue at the end (exact McNemar test on the discordant pairs) and which method
-                        rescued first (sign test, ties left out), for every cell, the non-default cells (a
-                        check of the default cell's finding on other settings) and the healthy starts;
+                        rescue and the collapse at the end (exact McNemar tests on the discordant pairs) and
+                        which method rescued first (sign test, ties left out), for every cell, the
+                        non-default cells (a check of the default cell's finding on other settings) and the
+                        healthy starts;
   fig_sensitivity.png   a heat-map of the rescue rate, cells by method, annotated k/n and median.
 A cell reproduces the paper's qualitative picture when most VDN runs collapse after the malfunction (their
 before-test team return >= 0, the final one < 0; a run already below 0 before it lost the optimum before
