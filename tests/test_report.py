@@ -498,6 +498,30 @@ def test_compare_lists_differing_options_final_levels_and_peak_td_loss(tmp_path)
     assert set(pooled) == {"slow", "fast"} and float(pooled["fast"]["peak_td_loss"]) == 7e5
 
 
+def test_compare_partial_lists_runs_still_going(tmp_path):
+    runs = tmp_path / "runs"
+    kw = {"env_id": "Ant-4x2", "total": 800, "malfunction": 400}
+    test_before, test_after = ant_row("test", 400, "before", 5.0, 6.0), ant_row("test", 800, "after", 7.0, 8.0)
+    evals = [ant_row("eval", 100 * (i + 1), "before", -10.0 + i, 1.0 + i) for i in range(4)]
+    write_run(runs, "done", "IQF", 1, [*evals, test_before], test_before, test_after, **kw)
+    write_run(runs, "early", "IQF", 2, evals[:2], None, None, summary=False, **kw)  # not yet at the malfunction
+    after = [ant_row("eval", 500, "after", -3.0, 2.5), ant_row("eval", 600, "after", -1.0, 3.5)]
+    write_run(runs, "past", "IQF", 3, [*evals, test_before, *after], None, None, summary=False, **kw)
+    write_run(runs, "tangled", "IQF", 4, evals[2:] + evals[:2], None, None, summary=False, **kw)  # two writers
+    cmd = [sys.executable, str(ROOT / "tools" / "compare.py"), "--runs-dir", str(runs), "--final-k", "2"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert [r["run"] for r in read_csv(runs / "compare.csv")] == ["done"]  # without --partial: complete runs only
+    proc = subprocess.run([*cmd, "--partial"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    rows = {r["run"]: r for r in read_csv(runs / "compare.csv")}
+    assert set(rows) == {"done", "early", "past"}  # the out-of-order log stays out
+    assert [int(rows[n]["last_eval_episode"]) for n in ("done", "early", "past")] == [400, 200, 600]
+    assert rows["early"]["before_team_return"] == "" and float(rows["past"]["before_team_return"]) == 5.0
+    assert float(rows["past"]["final2_team_return"]) == -2.0 and float(rows["early"]["final2_origin_distance"]) == 1.5
+    assert "tangled" in proc.stderr and "incomplete" not in proc.stderr
+
+
 def test_compare_without_runs_is_a_one_line_error(tmp_path):
     cmd = [sys.executable, str(ROOT / "tools" / "compare.py"), "--runs-dir", str(tmp_path / "none")]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)

@@ -4,17 +4,20 @@ they reached (an ablation table; tools/report.py instead pools seeds of one meth
     python tools/compare.py --runs-dir results/ablations/ant_mqf_tau
     python tools/compare.py --runs-dir results/ablations/bf16/runs results/ant_protocol/runs --include "ant__mqf*" \
         --out-dir results/ablations/bf16                     # several folders are pooled
+    python tools/compare.py --runs-dir runs --partial        # also the runs still going (a probe to watch)
 
 Per run: the options whose values differ across the compared runs; the greedy test before the
 malfunction (team return, origin distance for the Ant); the mean of the last --final-k eval rows; and,
 where the run folder holds its TensorBoard events, the peaks of the learning diagnostics: the loss, the
 squared-error TD loss before and after the malfunction, |mean Q_tot| and the gradient norm (a diverging
-Q-function shows here first). Writes compare.md and compare.csv into --out-dir (default: the first --runs-dir).
+Q-function shows here first). With --partial, runs without a summary.json (still going, or stopped) are
+listed too, with the episode their eval log reaches. Writes compare.md and compare.csv into --out-dir (default: the first --runs-dir).
 """
 
 from __future__ import annotations
 
 import csv
+import json
 import logging
 import math
 import sys
@@ -25,7 +28,7 @@ import numpy as np
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from report import load_runs  # noqa: E402  (the same tolerant log reader as the report)
+from report import Run, load_runs, out_of_order, read_jsonl  # noqa: E402  (the same tolerant log reader as the report)
 
 IGNORED = {"run_name", "exp_name", "resume", "save_model", "capture_video", "log_every", "checkpoint_every"}
 IGNORED |= {"provenance", "keep_checkpoint", "branch_from", "malfunction_checkpoint", "print_every"}
@@ -41,6 +44,8 @@ class Args:
     """use only runs whose folder name matches one of these glob patterns"""
     final_k: int = 3
     """the final level is the mean of the last FINAL_K eval rows"""
+    partial: bool = False
+    """also list runs without a summary.json (still going or stopped), with the last episode they logged"""
 
 
 DIAGNOSTICS = (
@@ -83,6 +88,20 @@ def diagnostics(run_dir: Path, split_step: int | None) -> dict[str, float]:
     return peaks
 
 
+def partial_run(run_dir: Path, warn) -> Run | None:
+    """A run without a summary.json: its config and eval rows, the before-malfunction test once eval.jsonl
+    holds it (None if its config is unreadable or its eval log out of order, as load_runs skips them)."""
+    try:
+        config = json.loads((run_dir / "config.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    rows = read_jsonl(run_dir / "eval.jsonl", warn) if (run_dir / "eval.jsonl").is_file() else []
+    if out_of_order(rows):
+        return None
+    tests = [r for r in rows if r.get("kind") == "test" and r.get("phase") == "before"]
+    return Run(run_dir.name, config, {"before": tests[0] if tests else {}}, rows)
+
+
 def fmt(x) -> str:
     if x is None or (isinstance(x, float) and math.isnan(x)):
         return "—"
@@ -95,8 +114,16 @@ def main(args: Args) -> None:
     if args.final_k < 1:
         raise ValueError(f"--final-k must be >= 1, got {args.final_k}")
     runs, skipped, folder = [], [], {}
+
+    def warn(message: str) -> None:
+        if not (args.partial and ": incomplete (" in message):
+            print("warning:", message, file=sys.stderr)
+
     for d in args.runs_dir:
-        found, missing = load_runs(Path(d), list(args.include), lambda m: print("warning:", m, file=sys.stderr))
+        found, missing = load_runs(Path(d), list(args.include), warn)
+        if args.partial:
+            found += [r for name in missing if (r := partial_run(Path(d) / name, warn)) is not None]
+            missing = [name for name in missing if name not in {r.name for r in found}]
         runs, skipped, folder = runs + found, skipped + missing, folder | {id(r): Path(d) / r.name for r in found}
     if not runs:
         raise ValueError(f"no complete runs under {', '.join(args.runs_dir)} (incomplete: {', '.join(skipped)})")
@@ -104,6 +131,7 @@ def main(args: Args) -> None:
     differing = [k for k in keys if len({repr(r.config.get(k)) for r in runs}) > 1]
     header = ["run", *differing, "before_team_return", "before_origin_distance"]
     header += [f"final{args.final_k}_team_return", f"final{args.final_k}_origin_distance", *DIAGNOSTICS]
+    header += ["last_eval_episode"] if args.partial else []
     rows = []
     for r in runs:
         before, last = r.summary["before"], r.evals[-args.final_k :]
@@ -112,6 +140,7 @@ def main(args: Args) -> None:
         rows.append([r.name, *(r.config.get(k) for k in differing), before.get("team_return"),
                      before.get("origin_distance"), *final,
                      *diagnostics(folder[id(r)], before.get("global_step")).values()])  # fmt: skip
+        rows[-1] += [last[-1]["episode"] if last else 0] if args.partial else []
     out = Path(args.out_dir or args.runs_dir[0])
     out.mkdir(parents=True, exist_ok=True)
     md = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
