@@ -520,6 +520,17 @@ def test_compare_partial_lists_runs_still_going(tmp_path):
     assert rows["early"]["before_team_return"] == "" and float(rows["past"]["before_team_return"]) == 5.0
     assert float(rows["past"]["final2_team_return"]) == -2.0 and float(rows["early"]["final2_origin_distance"]) == 1.5
     assert "tangled" in proc.stderr and "incomplete" not in proc.stderr
+    from torch.utils.tensorboard import SummaryWriter
+
+    with SummaryWriter(runs / "past") as writer:  # global step = 100 x episode in these rows
+        for step, q in [(10000, -4.0), (50000, 90.0)]:
+            writer.add_scalar("losses/q_taken_mean", q, step)
+    proc = subprocess.run([*cmd, "--partial", "--until-episode", "200"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    rows = {r["run"]: r for r in read_csv(runs / "compare.csv")}  # every run cut at episode 200
+    assert [int(rows[n]["last_eval_episode"]) for n in ("done", "early", "past")] == [200, 200, 200]
+    assert float(rows["past"]["final2_team_return"]) == -9.5 and rows["done"]["before_team_return"] == ""
+    assert float(rows["past"]["peak_abs_q_taken"]) == 4.0  # the peak at episode 500 is past the cut
 
 
 def test_compare_without_runs_is_a_one_line_error(tmp_path):

@@ -5,13 +5,15 @@ they reached (an ablation table; tools/report.py instead pools seeds of one meth
     python tools/compare.py --runs-dir results/ablations/bf16/runs results/ant_protocol/runs --include "ant__mqf*" \
         --out-dir results/ablations/bf16                     # several folders are pooled
     python tools/compare.py --runs-dir runs --partial        # also the runs still going (a probe to watch)
+    python tools/compare.py --runs-dir runs --partial --until-episode 4000   # every run cut at one budget
 
 Per run: the options whose values differ across the compared runs; the greedy test before the
 malfunction (team return, origin distance for the Ant); the mean of the last --final-k eval rows; and,
 where the run folder holds its TensorBoard events, the peaks of the learning diagnostics: the loss, the
 squared-error TD loss before and after the malfunction, |mean Q_tot| and the gradient norm (a diverging
 Q-function shows here first). With --partial, runs without a summary.json (still going, or stopped) are
-listed too, with the episode their eval log reaches. Writes compare.md and compare.csv into --out-dir (default: the first --runs-dir).
+listed too, with the episode their eval log reaches; --until-episode cuts every run's log (eval rows and
+diagnostics) at one episode, so runs of different lengths compare at a common budget. Writes compare.md and compare.csv into --out-dir (default: the first --runs-dir).
 """
 
 from __future__ import annotations
@@ -46,6 +48,9 @@ class Args:
     """the final level is the mean of the last FINAL_K eval rows"""
     partial: bool = False
     """also list runs without a summary.json (still going or stopped), with the last episode they logged"""
+    until_episode: int | None = None
+    """use only what each run logged up to this episode (its eval rows, and its diagnostics up to the last kept
+    eval row's global step)"""
 
 
 DIAGNOSTICS = (
@@ -57,10 +62,11 @@ DIAGNOSTICS = (
 )
 
 
-def diagnostics(run_dir: Path, split_step: int | None) -> dict[str, float]:
-    """Peaks of the run's TensorBoard diagnostics, NaN where not logged: the loss; the squared-error TD
-    loss (losses/td_loss_mse, else losses/td_loss of a squared-loss run) up to the malfunction's global
-    step and after it; the largest |mean Q_tot of the taken actions|; the largest gradient norm."""
+def diagnostics(run_dir: Path, split_step: int | None, until_step: float = math.inf) -> dict[str, float]:
+    """Peaks of the run's TensorBoard diagnostics up to until_step, NaN where not logged: the loss; the
+    squared-error TD loss (losses/td_loss_mse, else losses/td_loss of a squared-loss run) up to the
+    malfunction's global step and after it; the largest |mean Q_tot of the taken actions|; the largest
+    gradient norm."""
     peaks = dict.fromkeys(DIAGNOSTICS, math.nan)
     if not any(run_dir.glob("events.out.tfevents.*")):
         return peaks
@@ -72,7 +78,8 @@ def diagnostics(run_dir: Path, split_step: int | None) -> dict[str, float]:
     events = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
     events.Reload()
     tags = events.Tags()["scalars"]
-    series = {t: [(e.step, e.value) for e in events.Scalars(t)] for t in tags if t.startswith("losses/")}
+    series = {t: [(e.step, e.value) for e in events.Scalars(t) if e.step <= until_step] for t in tags
+              if t.startswith("losses/")}  # fmt: skip
 
     def peak(tag, keep=lambda step: True, f=lambda v: v):
         values = [f(v) for step, v in series.get(tag, []) if keep(step)]
@@ -113,6 +120,8 @@ def fmt(x) -> str:
 def main(args: Args) -> None:
     if args.final_k < 1:
         raise ValueError(f"--final-k must be >= 1, got {args.final_k}")
+    if args.until_episode is not None and args.until_episode < 1:
+        raise ValueError(f"--until-episode must be >= 1, got {args.until_episode}")
     runs, skipped, folder = [], [], {}
 
     def warn(message: str) -> None:
@@ -134,12 +143,17 @@ def main(args: Args) -> None:
     header += ["last_eval_episode"] if args.partial else []
     rows = []
     for r in runs:
+        until_step = math.inf
+        if args.until_episode is not None:
+            r.rows = [row for row in r.rows if row.get("episode", 0) <= args.until_episode]
+            until_step = max((row.get("global_step", 0) for row in r.rows), default=0)
         before, last = r.summary["before"], r.evals[-args.final_k :]
+        before = {} if before.get("episode", 0) > (args.until_episode or math.inf) else before
         final = [float(np.mean([e.get(k, math.nan) for e in last])) if last else math.nan
                  for k in ("team_return", "origin_distance")]  # fmt: skip
         rows.append([r.name, *(r.config.get(k) for k in differing), before.get("team_return"),
                      before.get("origin_distance"), *final,
-                     *diagnostics(folder[id(r)], before.get("global_step")).values()])  # fmt: skip
+                     *diagnostics(folder[id(r)], before.get("global_step"), until_step).values()])  # fmt: skip
         rows[-1] += [last[-1]["episode"] if last else 0] if args.partial else []
     out = Path(args.out_dir or args.runs_dir[0])
     out.mkdir(parents=True, exist_ok=True)
