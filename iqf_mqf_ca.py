@@ -149,8 +149,9 @@ class Args:
     """the next state's value: top-mean: the mean of the target net's top --top-fraction of the sampled actions'
     values (the authors' quantile option; with max, Q ran away after the failure: docs/continuous.md); max: their
     maximum (the paper's text); double: the target net's value at the online net's best sample"""
-    top_fraction: float = 0.01
-    """with --target-value top-mean: the share of sampled actions averaged (the authors' quantile: 1%)"""
+    top_fraction: float | None = None
+    """with --target-value top-mean: the share of sampled actions averaged (None: 1% for mqf and ca-mqf, the
+    authors' quantile; 10% for iqf, whose Q ran away with 1% [inferred]: docs/continuous.md)"""
     replay_action: Literal["chosen", "executed"] = "chosen"
     """the failed leg's action in the replay: the one the policy chose, or the one executed (zero torque, as
     the authors' code stores)"""
@@ -499,6 +500,8 @@ if __name__ == "__main__":
         if checkpoint and len(eval_rows) < checkpoint["loop"]["eval_lines"]:
             raise ValueError(f"{source_dir}/eval.jsonl has fewer rows than its checkpoint recorded")
         env, eval_env = make_env(args), make_env(args)
+        if args.top_fraction is None:  # IQF's every agent bootstraps on its own max: it needs the softer one
+            args.top_fraction = 0.1 if args.algo == "iqf" else 0.01
         check_args(args, env.agents)
         schedule = envs.malfunction_schedule(args.malfunction_agent, args.malfunction_episode,
                                              args.later_malfunctions, env.agents, args.total_episodes)  # fmt: skip

@@ -320,18 +320,21 @@ def test_ca_mqf_smoke_run_writes_the_logging_contract(ca_run):
 
 
 @pytest.mark.parametrize(
-    "algo,method,options",
+    "algo,method,options,top_fraction",
     [
-        ("iqf", "IQF", ["--basis", "fourier", "--target-value", "max", "--td-loss", "huber"]),
-        ("mqf", "MQF", ["--basis", "legendre", "--tau-per", "env-step"]),
-        ("mqf", "MQF", ["--bf16", "--tau-per", "update", "--target-value", "double", "--max-grad-norm", "1"]),
+        ("iqf", "IQF", ["--basis", "fourier", "--target-value", "max", "--td-loss", "huber"], 0.1),
+        ("iqf", "IQF", ["--top-fraction", "0.05"], 0.05),
+        ("mqf", "MQF", ["--basis", "legendre", "--tau-per", "env-step"], 0.01),
+        ("mqf", "MQF", ["--bf16", "--tau-per", "update", "--target-value", "double", "--max-grad-norm", "1"], 0.01),
     ],
 )
-def test_iqf_and_mqf_smoke_runs_with_other_bases_and_a_locked_leg(tmp_path, algo, method, options):
+def test_iqf_and_mqf_smoke_runs_with_other_bases_and_a_locked_leg(tmp_path, algo, method, options, top_fraction):
     run(tmp_path, "--algo", algo, "--run-name", "r", "--malfunction-mode", "lock", *options, *TINY)
     summary = json.loads((tmp_path / "runs" / "r" / "summary.json").read_text())
     assert summary["method"] == method and summary["n_updates"] > 0
     assert (summary["before"]["phase"], summary["after"]["phase"]) == ("before", "after")
+    # --top-fraction's default is per method (IQF 10%, MQF 1%), written resolved into config.json
+    assert json.loads((tmp_path / "runs" / "r" / "config.json").read_text())["top_fraction"] == top_fraction
 
 
 def test_same_seed_same_log(ca_run, tmp_path):
