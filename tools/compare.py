@@ -13,7 +13,8 @@ where the run folder holds its TensorBoard events, the peaks of the learning dia
 squared-error TD loss before and after the malfunction, |mean Q_tot| and the gradient norm (a diverging
 Q-function shows here first). With --partial, runs without a summary.json (still going, or stopped) are
 listed too, with the episode their eval log reaches; --until-episode cuts every run's log (eval rows and
-diagnostics) at one episode, so runs of different lengths compare at a common budget. Writes compare.md and compare.csv into --out-dir (default: the first --runs-dir).
+diagnostics) at one episode, so runs of different lengths compare at a common budget. Writes compare.md
+and compare.csv into --out-dir (default: the first --runs-dir).
 """
 
 from __future__ import annotations
