@@ -303,6 +303,10 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, args, message):
 # 2000 episodes, malfunction at 600, each epsilon decay over 300. The learning rate is 3e-4, chosen for this
 # short budget (1e-3 makes VDN's greedy policy often degrade a few hundred episodes after epsilon
 # bottoms out: measured at this budget, green rescued in 5 of seeds 1-8 with 1e-3, in 7 of 8 with 3e-4).
+# The outcome of a seed depends on the CPU (its float rounding): with 3e-4, 7 of seeds 1-8 on the machine
+# that chose these numbers, 5 of 8 on an AMD EPYC (seeds 1, 3, 4 failed; 2026-12-20). So the
+# rescue test asks for 2 of 6 seeds, which a team that does not learn the push (0 rescues) cannot pass and a
+# 5-in-8 learner passes with probability 0.97 (binomial).
 LEARN = ["--total-episodes", "2000", "--malfunction-episode", "600", "--exploration-episodes", "300"]
 LEARN += ["--learning-rate", "3e-4", "--eval-every", "100", "--checkpoint-every", "2000"]
 
@@ -310,7 +314,7 @@ LEARN += ["--learning-rate", "3e-4", "--eval-every", "100", "--checkpoint-every"
 def test_ca_vdn_learns_the_rescue(tmp_path):
     """Short CA-VDN runs: before the malfunction all four agents consume (6 each); after it, the greedy team
     consumes every resource with green pushed onto one (green's reward > 0 needs that: it cannot move)."""
-    seeds, outcomes = (1, 2, 3), []
+    seeds, outcomes = (1, 2, 3, 4, 5, 6), []
     procs = [
         subprocess.Popen(
             [
@@ -338,7 +342,7 @@ def test_ca_vdn_learns_the_rescue(tmp_path):
         outcomes.append((summary["before"]["returns"], after["returns"], after["consumed"]))
     rescued = [all(consumed.values()) and after["green"] > 0 for _, after, consumed in outcomes]
     assert sum(rescued) >= 2, outcomes
-    assert sum(before["green"] > 0 for before, _, _ in outcomes) >= 2, outcomes
+    assert sum(before["green"] > 0 for before, _, _ in outcomes) >= 4, outcomes
     shutil.rmtree(tmp_path / "runs")
 
 
