@@ -251,12 +251,13 @@ def take_lock(run_dir: str):
 
 
 def provenance() -> dict:
-    """The code's git commit (dirty: with uncommitted changes), Python, the platform and package versions."""
+    """The code's git commit (dirty: with uncommitted changes), Python, the platform, the CPU and package versions."""
     git = f"git -C '{os.path.dirname(os.path.abspath(__file__))}' "
     commit, dirty = (subprocess.getoutput(git + c + " 2>/dev/null").strip() for c in ("rev-parse HEAD", "status -s"))
     found = {d.name for d in importlib.metadata.distributions()}
+    cpu = subprocess.getoutput("grep -m1 'model name' /proc/cpuinfo 2>/dev/null").partition(":")[2].strip()
     return {"git_commit": commit or None, "git_dirty": bool(dirty) if commit else None,
-            "python": platform.python_version(), "platform": platform.platform(),
+            "python": platform.python_version(), "platform": platform.platform(), "cpu": cpu or platform.processor(),
             "packages": {p: importlib.metadata.version(p) for p in PACKAGES if p in found}}  # fmt: skip
 
 

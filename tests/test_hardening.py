@@ -138,6 +138,7 @@ def test_a_finished_run_names_its_folder_records_provenance_and_drops_its_checkp
     prov = json.loads((run_dir / "config.json").read_text())["provenance"]
     assert prov["python"] == ".".join(map(str, sys.version_info[:3])) and prov["packages"]["torch"] == torch.__version__
     assert prov["git_commit"] is None or (len(prov["git_commit"]) == 40 and isinstance(prov["git_dirty"], bool))
+    assert isinstance(prov["cpu"], str)  # the CPU model: another CPU rounds differently (docs/results.md)
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
