@@ -101,6 +101,40 @@ def test_compounded_soft_update_equals_one_per_step():
         torch.testing.assert_close(pa, pb)
 
 
+def test_learning_finds_each_agents_best_action_from_the_team_reward():
+    """A one-step task (every transition terminates): team reward = sum_j -(a_j - peak_j)^2, replayed from
+    random actions. The loop's own update (critics on the TD target, then each actor through its critic
+    with the other agents' replayed actions) brings every actor's action near its own peak, whatever the
+    observation; before training they are far from it. (The ReLU critics fit the quadratic only roughly, so
+    the actions come near their peaks, not onto them: about 0.1 off on average after 900 updates, from 0.5.)"""
+    torch.manual_seed(0)
+    n, obs_dim, batch = 4, 3, 128
+    peaks = torch.tensor([[0.5, -0.5], [-0.6, 0.2], [0.0, 0.7], [0.8, 0.8]])
+    actor = maddpg.StackedMLP(n, [obs_dim, 32, 32, 2], torch.tanh, torch.tanh)
+    critic = maddpg.StackedMLP(n, [n * obs_dim + n * 2, 64, 64, 1], torch.relu)
+    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=1e-3)
+    critic_optimizer = torch.optim.Adam(critic.parameters(), lr=3e-3)
+    test_obs = torch.randn(n, 100, obs_dim)
+    with torch.no_grad():
+        start_error = (actor(test_obs) - peaks[:, None]).abs().mean().item()
+    for _ in range(900):
+        obs, actions = torch.randn(n, batch, obs_dim), torch.empty(n, batch, 2).uniform_(-1, 1)
+        rewards = -((actions - peaks[:, None]) ** 2).sum(-1).sum(0)  # one team reward per transition
+        target = maddpg.critic_td_target(rewards, torch.ones(batch), torch.zeros(n, batch), 0.99)
+        q_taken = critic(maddpg.critic_inputs(maddpg.joint(obs), maddpg.joint(actions), n)).squeeze(-1)
+        critic_optimizer.zero_grad()
+        maddpg.critic_loss(q_taken, target).backward()
+        critic_optimizer.step()
+        own = maddpg.own_action_joint(actions, actor(obs))
+        q_own = critic(maddpg.critic_inputs(maddpg.joint(obs), own, n), frozen=True).squeeze(-1)
+        actor_optimizer.zero_grad()
+        maddpg.actor_loss(q_own).backward()
+        actor_optimizer.step()
+    with torch.no_grad():
+        error = (actor(test_obs) - peaks[:, None]).abs().mean().item()
+    assert start_error > 0.4 and error < 0.15, (start_error, error)
+
+
 def start(cwd, *extra):
     return subprocess.Popen(
         [sys.executable, SCRIPT, *extra], cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
