@@ -147,6 +147,18 @@ def curve(before, after, malfunction=100, step=10):
     ]
 
 
+def test_protocol_text_names_each_methods_seeds_and_budget():
+    def run(method, seed):
+        summary = {"method": method, "seed": seed, "total_episodes": 200, "malfunction_episode": 100}
+        return report.Run(f"r{seed}", {}, summary, [])
+
+    groups = {("ant", "MQF"): [run("MQF", s) for s in (1, 2, 3)], ("ant", "MADDPG"): [run("MADDPG", 2)]}
+    assert report.protocol_text(groups) == (
+        "Our runs — MQF: seeds 1–3 (n=3), 200 episodes, malfunction at episode 100; "
+        "MADDPG: seed 2 (n=1), 200 episodes, malfunction at episode 100."
+    )
+
+
 def test_recovery_on_a_ramp():
     # drops from 24 to -100 at episode 110, climbs linearly to 0 at episode 160, stays there
     rows = curve([24.0] * 10, [-100, -80, -60, -40, -20, 0, 0, 0, 0, 0])

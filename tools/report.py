@@ -441,7 +441,8 @@ def protocol_text(groups: dict) -> str:
     shared: dict[str, list[str]] = {}
     for (_, m), rs in groups.items():
         total, malfunction = rs[0].budget
-        key = f"seeds {seeds_text(rs)} (n={len(rs)}), {total} episodes, malfunction at episode {malfunction}"
+        word = "seed" if len(rs) == 1 else "seeds"
+        key = f"{word} {seeds_text(rs)} (n={len(rs)}), {total} episodes, malfunction at episode {malfunction}"
         shared.setdefault(key, []).append(m)
     parts = [f"{', '.join(ms)}: {key}" for key, ms in shared.items()]
     return "Our runs — " + "; ".join(parts) + "." if parts else "Our runs — none found."
@@ -845,7 +846,7 @@ def ant_curves(plt, groups: dict):
 def ant_trajectories(plt, groups: dict):
     """Paper Fig. 4b-c: torso x-y paths of every Ant run's test, before and after the malfunction."""
     paths = [
-        (m, i, phase, trajectory(r, phase))
+        (m, r.seed if isinstance(r.seed, int) else i + 1, phase, trajectory(r, phase))
         for (env, m), rs in groups.items()
         if env != "gridworld"
         for i, r in enumerate(rs)
@@ -856,10 +857,10 @@ def ant_trajectories(plt, groups: dict):
         return None
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.8), sharex=True, sharey=True)
     styles = ("-", "--", ":", "-.")  # one line style per seed, one colour per method
-    for m, i, phase, xy in paths:
+    for m, seed, phase, xy in paths:
         ax = axes[int(phase == "after")]
-        ax.plot(xy[:, 0], xy[:, 1], color=METHOD_COLORS.get(m), ls=styles[i % len(styles)], lw=1.2, alpha=0.8,
-                label=f"{m}, run {i + 1}")  # fmt: skip
+        ax.plot(xy[:, 0], xy[:, 1], color=METHOD_COLORS.get(m), ls=styles[(seed - 1) % len(styles)], lw=1.2,
+                alpha=0.8, label=f"{m}, seed {seed}")  # fmt: skip
     shared = {"MQF", "CA-MQF"} <= {p[0] for p in paths}  # a branch: one path before the malfunction
     for ax, phase in zip(axes, ("before", "after"), strict=True):
         ax.plot(0, 0, "ko", ms=4)
