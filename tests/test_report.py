@@ -224,6 +224,38 @@ def test_iqm_and_bootstrap():
     assert 1.0 <= lo < 3.0 < hi <= 5.0
 
 
+def test_block_length_on_hand_computed_series():
+    # 1, 2, 3, 4: deviations -1.5, -0.5, 0.5, 1.5, rho = 1.25 / 5 = 0.25; (0.5 / 0.9375)^(2/3) * 4^(1/3) = 1.04 -> 2
+    assert report.block_length([1.0, 2.0, 3.0, 4.0]) == 2
+    # 1..10: rho = 57.75 / 82.5 = 0.7; (1.4 / 0.51)^(2/3) * 10^(1/3) = 4.22 -> 5 (= n // 2, the cap)
+    assert report.block_length(np.arange(1.0, 11.0)) == 5
+    # 1..100: rho = (83325 - 49.5^2 - 49.5) / 83325 = 0.97; (1.94 / 0.0591)^(2/3) * 100^(1/3) = 47.6 -> 48 (cap 50)
+    assert report.block_length(np.arange(1.0, 101.0)) == 48
+    assert report.block_length([1.0, -1.0, 1.0, -1.0, 1.0, -1.0]) == 1  # negative rho: independent resampling
+    assert report.block_length([3.0] * 6) == 1  # no variance
+
+
+def test_block_bootstrap_keeps_the_autocorrelation():
+    """Blocks of 1 are the plain percentile bootstrap (the same draws); on an AR(1) series with phi = 0.9 the
+    plain CI is too narrow (its width ~ sqrt((1 - phi) / (1 + phi)) = 0.23 of the honest one) and the block CI
+    widens; on independent values the two agree."""
+    rng = np.random.default_rng(1)
+    iid = rng.normal(size=200)
+    lo, hi, length = report.block_bootstrap_ci(iid)
+    plain = report.bootstrap_ci((iid,), np.mean)
+    assert length <= 2 and 0.8 < (hi - lo) / (plain[1] - plain[0]) < 1.25
+    alternating = np.array([1.0, -1.0] * 10) + np.linspace(0, 0.1, 20)
+    lo, hi, length = report.block_bootstrap_ci(alternating)
+    assert length == 1 and (lo, hi) == pytest.approx(report.bootstrap_ci((alternating,), np.mean), abs=1e-12)
+    ar = np.zeros(400)
+    for t in range(1, 400):
+        ar[t] = 0.9 * ar[t - 1] + rng.normal()
+    lo, hi, length = report.block_bootstrap_ci(ar)
+    plain = report.bootstrap_ci((ar,), np.mean)
+    assert length > 5 and (hi - lo) > 2 * (plain[1] - plain[0]) and lo < ar.mean() < hi
+    assert report.block_bootstrap_ci([2.0])[:2] == pytest.approx((math.nan, math.nan), nan_ok=True)
+
+
 def test_compare_two_methods():
     a, b = [10.0, 11.0, 12.0, 13.0, 14.0], [0.0, 1.0, 2.0, 3.0, 4.0]
     c = report.compare_two(a, b)
@@ -307,6 +339,9 @@ def test_per_seed_paired_comparison_on_known_differences(tmp_path):
     assert float(one["mean_diff"]) == pytest.approx(5.5) and float(one["final_test_diff"]) == pytest.approx(30.0)
     assert float(one["ci_lo"]) < 5.5 < float(one["ci_hi"]) and float(one["ci_lo"]) >= 1.0
     assert float(one["wilcoxon_p"]) == pytest.approx(2 / 2**10, rel=1e-5)  # the csv keeps 6 digits
+    # the differences 1..10 trend (lag-1 autocorrelation 0.7): blocks of 5, a wider interval than the plain one
+    assert one["block_len"] == "5" and float(one["block_ci_lo"]) < float(one["ci_lo"]) < 5.5
+    assert float(one["ci_hi"]) < float(one["block_ci_hi"])
     assert float(paired[("1", "origin_distance")]["mean_diff"]) == pytest.approx(0.55)
     two = paired[("2", "team_return")]
     assert float(two["mean_diff"]) == 0.0 and two["a_ahead"] == "0" and two["wilcoxon_p"] == "nan"

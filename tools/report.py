@@ -195,6 +195,36 @@ def bootstrap_ci(samples: tuple, statistic, level: float = 0.95) -> tuple[float,
     return float(res.confidence_interval.low), float(res.confidence_interval.high)
 
 
+def block_length(x) -> int:
+    """Block length for the block bootstrap of a mean: Carlstein's (1986) AR(1) plug-in,
+    L = (2ρ / (1 − ρ²))^(2/3) · n^(1/3) rounded up, with ρ the lag-1 sample autocorrelation; 1 (the
+    plain bootstrap) where ρ ≤ 0, at most n // 2 so that a resample mixes at least two blocks."""
+    x = np.asarray(x, dtype=float)
+    n, dev = len(x), x - x.mean()
+    den = float(dev @ dev)
+    rho = float(dev[:-1] @ dev[1:]) / den if n > 1 and den > 0 else 0.0
+    if rho <= 0:
+        return 1
+    rho = min(rho, 0.99)
+    return int(max(1, min(n // 2, math.ceil((2 * rho / (1 - rho**2)) ** (2 / 3) * n ** (1 / 3)))))
+
+
+def block_bootstrap_ci(x, level: float = 0.95, n_resamples: int = 10_000) -> tuple[float, float, int]:
+    """Circular block bootstrap CI of the mean of a series whose successive values are correlated (one
+    run's evals): resample runs of L successive values, L from `block_length`, so that a resample keeps the
+    series' autocorrelation and its mean varies as much as the series' does. Returns (low, high, L)."""
+    x = np.asarray(x, dtype=float)
+    n = len(x)
+    if n < 2:
+        return math.nan, math.nan, 1
+    length = block_length(x)
+    starts = np.random.default_rng(0).integers(0, n, size=(n_resamples, math.ceil(n / length)))
+    idx = ((starts[:, :, None] + np.arange(length)) % n).reshape(n_resamples, -1)[:, :n]
+    means = x[idx].mean(axis=1)
+    alpha = (1 - level) / 2
+    return float(np.quantile(means, alpha)), float(np.quantile(means, 1 - alpha)), length
+
+
 def compare_two(a, b, statistic=np.mean) -> dict:
     """A against B: the difference of the statistic, its bootstrap CI, and the two-sided Mann-Whitney U
     test's p (ranks, so censored times, inf, count as the latest)."""
@@ -674,14 +704,16 @@ def comparison_table(groups: dict, opts: dict) -> tuple[str, list[str], list[lis
 
 def paired_by_eval(a: Run, b: Run, key: str) -> dict:
     """Two runs of one seed (B's pre-malfunction training shared, as a branch shares it): A - B at every
-    post-malfunction eval episode both logged, its mean, the percentile bootstrap CI over those evals and the
-    Wilcoxon signed-rank p; and the difference of the final greedy tests."""
+    post-malfunction eval episode both logged, its mean, the percentile bootstrap CI over those evals (as if
+    independent), the block bootstrap CI (keeping their autocorrelation) and the Wilcoxon signed-rank p; and
+    the difference of the final greedy tests."""
     after_a = {r["episode"]: r[key] for r in a.evals if r.get("phase") == "after" and key in r}
     after_b = {r["episode"]: r[key] for r in b.evals if r.get("phase") == "after" and key in r}
     diff = np.array([after_a[e] - after_b[e] for e in sorted(set(after_a) & set(after_b))], dtype=float)
     tests = [(run.summary.get("after") or {}).get(key) for run in (a, b)]
     out = {"n": len(diff), "ahead": int((diff > 0).sum()), "mean": float(diff.mean()) if len(diff) else math.nan}
     out["lo"], out["hi"] = bootstrap_ci((diff,), np.mean) if len(diff) >= 2 else (math.nan, math.nan)
+    out["block_lo"], out["block_hi"], out["block_len"] = block_bootstrap_ci(diff)
     out["p"] = float(stats.wilcoxon(diff).pvalue) if len(diff) >= 2 and np.any(diff) else math.nan
     out["test"] = tests[0] - tests[1] if None not in tests else math.nan
     return out
@@ -691,7 +723,7 @@ def paired_table(groups: dict) -> tuple[str, list[str], list[list]] | None:
     """Where a method has fewer than PER_SEED_BELOW seeds: per seed, A against B paired by eval episode after
     the malfunction (None: every method has enough seeds for the comparison table)."""
     header = ["A vs B", "Env", "Seed", "Metric", "final test A − B", "evals (A ahead)", "mean A − B over evals",
-              "95% bootstrap CI", "Wilcoxon p"]  # fmt: skip
+              "95% bootstrap CI", "Wilcoxon p", "95% block-bootstrap CI (block)"]  # fmt: skip
     rows, csv_rows = [], []
     for env in sorted({env for env, _ in groups}):
         by_method = {m: {r.seed: r for r in rs} for (e, m), rs in groups.items() if e == env}
@@ -704,10 +736,12 @@ def paired_table(groups: dict) -> tuple[str, list[str], list[list]] | None:
                     c = paired_by_eval(by_method[a][seed], by_method[b][seed], key)
                     ci = "—" if not np.isfinite(c["lo"]) else f"[{c['lo']:.2f}, {c['hi']:.2f}]"
                     p = "—" if not np.isfinite(c["p"]) else f"{c['p']:.3f}"
+                    block = "—" if not np.isfinite(c["block_lo"]) else (
+                        f"[{c['block_lo']:.2f}, {c['block_hi']:.2f}] ({c['block_len']})")  # fmt: skip
                     rows.append([f"{a} vs {b}", env, str(seed), key, f"{c['test']:.2f}", f"{c['n']} ({c['ahead']})",
-                                 f"{c['mean']:.2f}", ci, p])  # fmt: skip
+                                 f"{c['mean']:.2f}", ci, p, block])  # fmt: skip
                     csv_rows.append([a, b, env, seed, key, c["test"], c["n"], c["ahead"], c["mean"], c["lo"], c["hi"],
-                                     c["p"]])  # fmt: skip
+                                     c["p"], c["block_len"], c["block_lo"], c["block_hi"]])  # fmt: skip
     if not rows:
         return None
     md = "\n\n".join(
@@ -717,13 +751,16 @@ def paired_table(groups: dict) -> tuple[str, list[str], list[list]] | None:
             "Final test: the difference of the two runs' greedy tests at the end (their episodes' standard "
             "deviations are in the runs' logs). Evals: the post-malfunction eval episodes both runs logged, paired "
             "by episode; mean, 95% percentile bootstrap CI over those evals (10000 resamples, seed 0) and the "
-            "two-sided Wilcoxon signed-rank p. Successive evals of one run are autocorrelated, so the CI and p "
-            "are if anything too optimistic; they say whether one seed's two curves can be told apart, not how "
-            "the methods compare in general.",
+            "two-sided Wilcoxon signed-rank p, both of which treat the evals as independent. Successive evals of "
+            "one run are autocorrelated, which makes that CI and p too narrow; the block-bootstrap CI keeps the "
+            "autocorrelation (circular blocks of the number of successive evals in brackets, from the lag-1 "
+            "autocorrelation of the differences by Carlstein's AR(1) rule; 10000 resamples, seed 0) and is the "
+            "one to read. Either says whether one seed's two curves can be told apart, not how the methods "
+            "compare in general.",
         ]
     )
     cols = ["a", "b", "env_id", "seed", "metric", "final_test_diff", "n_evals", "a_ahead", "mean_diff", "ci_lo",
-            "ci_hi", "wilcoxon_p"]  # fmt: skip
+            "ci_hi", "wilcoxon_p", "block_len", "block_ci_lo", "block_ci_hi"]  # fmt: skip
     return md, cols, csv_rows
 
 
