@@ -2,7 +2,7 @@
 
     python tools/same_logs.py runs/A runs/B
     python tools/same_logs.py results/ablations/torch_threads/runs/ant__maddpg-1thread__1 \
-        results/ant_protocol/pending/ant__maddpg__1   # 1 vs 2 torch threads, same seed
+        results/ant_protocol/runs/ant__maddpg__1   # 1 vs 2 torch threads, same seed
 
 The check behind "a refactor must not move numerics" and "same seed, same machine, same result", for runs
 of different lengths (one stopped early, one still going): eval.jsonl rows are compared byte for byte over
