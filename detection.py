@@ -457,3 +457,69 @@ def refit(detector: Detector, memory, episode: int) -> None:
         return
     idx = (memory.pos - needed + np.arange(FIT_WINDOW)) % memory.capacity  # oldest first, margin left out
     moves.fit(memory.obs[:, idx], memory.actions[:, idx], memory.next_obs[:, idx])
+
+
+# The failure monitor: what the training loop asks, the same whoever tells the team (the oracle or a detector).
+class Oracle:
+    """The paper's assumption: at the episode an agent fails, the team is told who (the schedule,
+    [(episode, agent), ...]; agent None: the malfunction hits nobody, the team still reacts)."""
+
+    def __init__(self, schedule):
+        self.schedule, self.named = list(schedule), []
+
+    def step(self, obs, actions, next_obs) -> None:
+        pass
+
+    def episode_end(self, episode: int, team_return: float | None, global_step: int, memory=None):
+        """(the agents the team now treats as failed, None) at a failure, else None."""
+        if len(self.named) < len(self.schedule) and episode == self.schedule[len(self.named)][0]:
+            self.named.append(self.schedule[len(self.named)][1])
+            return list(self.named), None
+        return None
+
+    def state_dict(self) -> dict:
+        return {"named": list(self.named)}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.named = list(state["named"])
+
+
+class Alarms:
+    """A Detector in the oracle's place: the team reacts to its alarms. On the Ant the DynamicsDetector is
+    (re)fitted at the episode's end on the replay memory, when due (``refit``)."""
+
+    def __init__(self, detector: Detector):
+        self.detector, self.named = detector, []
+
+    def step(self, obs, actions, next_obs) -> None:
+        self.detector.step(obs, actions, next_obs)
+
+    def episode_end(self, episode: int, team_return: float | None, global_step: int, memory=None):
+        """(the agents named so far, the alarm's evidence) at an alarm, else None; team_return None (a
+        branch's first call, whose episode ended in the run it branched from): only the refit."""
+        alarm = None if team_return is None else self.detector.episode_end(team_return, episode, global_step)
+        if alarm:
+            self.named.append(alarm["agent"])
+            self.detector.rearm()  # and go on watching the others
+        if memory is not None and isinstance(self.detector.moves, DynamicsDetector):
+            refit(self.detector, memory, episode)
+        return (list(self.named), alarm) if alarm else None
+
+    def state_dict(self) -> dict:
+        return {"named": list(self.named), "detector": self.detector.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        """A monitor's state; an oracle's (a branch from an oracle run's malfunction.pt) starts a fresh detector."""
+        self.named = list(state["named"])
+        if "detector" in state:
+            self.detector.load_state_dict(state["detector"])
+
+
+def monitor(mode: str, schedule, agents, threshold: float, return_threshold: float, grid=None):
+    """The oracle, or the detector of ``mode`` (behaviour or return): the grid-world's MoveDetector with
+    grid=(n_rows, n_cols), else the Ant's DynamicsDetector."""
+    if mode == "oracle":
+        return Oracle(schedule)
+    moves = None if grid else DynamicsDetector(len(agents), threshold)
+    n_rows, n_cols = grid or (0, 0)
+    return Alarms(Detector(mode, agents, n_rows, n_cols, threshold, return_threshold, moves))

@@ -5,33 +5,25 @@ Each agent is its own DQN learning from its own reward r_i; the four networks ar
 
     python idqn.py
     python idqn.py --save-model --run-name idqn && python tools/replay.py runs/idqn/model.pt --out idqn.gif
+
+Read Args, the networks and the method's functions, then the loop under __main__; experiment.py is the
+shell (run folder, checkpoints, logs), detection.py tells the team who failed.
 """
 
-import atexit
-import contextlib
-import fcntl
-import importlib.metadata
-import importlib.util
-import io
-import json
 import math
 import os
-import platform
-import signal
-import subprocess
-import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 import torch
 import torch.nn as nn
-import tyro
-from torch.utils.tensorboard import SummaryWriter
 
 import detection
 import envs
+import experiment
+from buffers import ReplayMemory
 
 
 @dataclass
@@ -119,103 +111,7 @@ class Args:
     """bootstrap through the time limit (the observation has no clock, so a timeout is not a terminal state)"""
 
 
-# EXPERIMENT SHELL: command line, run folder, checkpoints; the same in all four scripts (a reader may skip it).
-SCRIPT, CHECKPOINT_FORMAT = os.path.basename(__file__), 4  # a checkpoint of another script or format is refused
-RESUMABLE = {"resume", "run_name", "total_episodes", "checkpoint_every", "keep_checkpoint", "log_every", "save_model"}
-RESUMABLE |= {"track", "wandb_project_name", "wandb_entity", "cuda", "torch_threads"}  # may change on resume
-PACKAGES = ("torch", "numpy", "tyro", "gymnasium", "pettingzoo", "mujoco", "gymnasium-robotics")
-STOP = []  # SIGTERM or Ctrl-C appends: the run checkpoints at the end of the episode, then exits with 130
-
-
-def fail(message) -> None:
-    print(f"error: {' '.join(str(message).replace('│', ' ').split())[:300]}", file=sys.stderr)  # one line, exit 2
-    sys.exit(2)
-
-
-def parse_args() -> tuple[Args, set[str]]:
-    """tyro's command line (a parse error as one `error:` line) and the names of the options given on it."""
-    boxed = io.StringIO()
-    try:
-        with contextlib.redirect_stderr(boxed):
-            args = tyro.cli(Args)
-    except SystemExit as e:
-        e.code and fail(boxed.getvalue().split("\n", 1)[-1].split("──")[0] or "bad command line")
-        raise
-    given = {a[2:].split("=")[0].removeprefix("no-").replace("-", "_") for a in sys.argv[1:] if a[:2] == "--"}
-    return args, given & set(vars(args))
-
-
-def load_checkpoint(path: str, args: Args, given: set[str], may_change: set[str]) -> tuple[dict, Args]:
-    """This script's checkpoint (weights_only: never runs code) and its options: the saved ones, or those given."""
-    if not os.path.isfile(path):
-        raise ValueError(f"no checkpoint at {path}")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:
-        raise ValueError(f"cannot read {path} as a weights-only checkpoint ({type(e).__name__})") from None
-    found = (
-        (ckpt.get("script", "an unknown script"), ckpt.get("format"))
-        if isinstance(ckpt, dict)
-        else ("an unknown script", None)
-    )
-    if found != (SCRIPT, CHECKPOINT_FORMAT):
-        raise ValueError(f"{path} is from {found[0]} format {found[1]}, not {SCRIPT} format {CHECKPOINT_FORMAT}")
-    saved, differ = ckpt["args"], sorted(k for k in given - may_change if getattr(args, k) != ckpt["args"].get(k))
-    if differ:
-        raise ValueError(f"{path} was written with other options: " + ", ".join(
-            f"--{k.replace('_', '-')} {getattr(args, k)} (saved: {saved.get(k)})" for k in differ))  # fmt: skip
-    return ckpt, Args(**saved | {k: getattr(args, k) for k in given})
-
-
-def save_checkpoint(path: str, state: dict) -> None:
-    torch.save({"script": SCRIPT, "format": CHECKPOINT_FORMAT} | state, path + ".tmp")
-    os.replace(path + ".tmp", path)  # atomic: an interrupted save leaves the previous file intact
-
-
-def training_state(args: Args, nets: dict, optimizers: dict, memory, rng: np.random.Generator, **loop) -> dict:
-    """Everything a resumed run needs: the options, networks, optimizers, replay memory, RNGs and loop state."""
-    rngs = {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state()}
-    rngs["cuda"] = torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None
-    return {"args": asdict(args), "nets": {k: v.state_dict() for k, v in nets.items()}, "rng": rngs, "loop": loop,
-            "optimizers": {k: v.state_dict() for k, v in optimizers.items()}, "memory": memory.state_dict()}  # fmt: skip
-
-
-def restore_state(checkpoint: dict, nets: dict, optimizers: dict, memory, rng: np.random.Generator) -> dict:
-    """Load a training_state into the objects; returns its loop state."""
-    for k, v in [*nets.items(), *optimizers.items()]:
-        v.load_state_dict(checkpoint["nets" if isinstance(v, nn.Module) else "optimizers"][k])
-    memory.load_state_dict(checkpoint["memory"])
-    rng.bit_generator.state = checkpoint["rng"]["numpy"]
-    torch.set_rng_state(checkpoint["rng"]["torch"])
-    if torch.cuda.is_available() and checkpoint["rng"]["cuda"] is not None:
-        torch.cuda.set_rng_state_all(checkpoint["rng"]["cuda"])
-    return checkpoint["loop"]
-
-
-def take_lock(run_dir: str):
-    """One writer per run folder: a POSIX lock on runs/<run>/lock (which holds the pid), freed when the process
-    ends however it ends, so the lock of a dead process never blocks; the file is removed at a normal exit."""
-    os.makedirs(run_dir, exist_ok=True)
-    lock = open(os.path.join(run_dir, "lock"), "a+")
-    try:
-        fcntl.lockf(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        raise ValueError(f"{run_dir} is in use by process {open(lock.name).read() or '?'}") from None
-    os.ftruncate(lock.fileno(), 0)
-    os.write(lock.fileno(), str(os.getpid()).encode())
-    atexit.register(lambda path=lock.name: os.path.exists(path) and os.remove(path))  # tidy: the OS frees the lock
-    return lock  # keep it referenced: closing the file frees the lock
-
-
-def provenance() -> dict:
-    """The code's git commit (dirty: with uncommitted changes), Python, the platform, the CPU and package versions."""
-    git = f"git -C '{os.path.dirname(os.path.abspath(__file__))}' "
-    commit, dirty = (subprocess.getoutput(git + c + " 2>/dev/null").strip() for c in ("rev-parse HEAD", "status -s"))
-    found = {d.name for d in importlib.metadata.distributions()}
-    cpu = subprocess.getoutput("grep -m1 'model name' /proc/cpuinfo 2>/dev/null").partition(":")[2].strip()
-    return {"git_commit": commit or None, "git_dirty": bool(dirty) if commit else None,
-            "python": platform.python_version(), "platform": platform.platform(), "cpu": cpu or platform.processor(),
-            "packages": {p: importlib.metadata.version(p) for p in PACKAGES if p in found}}  # fmt: skip
+SCRIPT, CHECKPOINT_FORMAT = os.path.basename(__file__), 5  # a checkpoint of another script or format is refused
 
 
 def make_env(args: Args) -> envs.GridWorld:
@@ -224,24 +120,10 @@ def make_env(args: Args) -> envs.GridWorld:
 
 def check_args(args: Args, agents: list[str]) -> None:
     """Raise ValueError naming the first bad option."""
-    positive = ("total_episodes", "malfunction_episode", "eval_every", "log_every", "buffer_size", "hidden_size")
-    positive += ("target_network_frequency", "batch_size", "train_iterations", "exploration_episodes")
-    rules = [
-        (getattr(args, k) > 0, f"--{k.replace('_', '-')} must be positive")
-        for k in (*positive, "learning_rate", "huber_delta")
-    ]
-    rules += [
-        (0 <= getattr(args, k) <= 1, f"--{k.replace('_', '-')} must be in [0, 1]")
-        for k in ("gamma", "start_e", "end_e")
-    ]
-    rules += [(args.malfunction_episode < args.total_episodes, "--malfunction-episode must be below --total-episodes")]
-    rules += [(args.malfunction_agent in (*agents, "none"), f"--malfunction-agent must be one of {agents} or none")]
-    rules += [(min(args.detection_threshold, args.return_threshold) > 0, "--detection-threshold and --return-threshold must be > 0")]  # fmt: skip
-    rules += [(args.checkpoint_every >= 0, "--checkpoint-every must be >= 0"), (args.run_name or not args.resume,
-              "--resume needs --run-name"), (not args.track or importlib.util.find_spec("wandb"), "--track needs wandb (pip install wandb)")]  # fmt: skip
-    for ok, message in rules:
-        if not ok:
-            raise ValueError(message)
+    counts = ("target_network_frequency", "train_iterations", "exploration_episodes")
+    rules = experiment.common_rules(args, [*agents, "none"], counts)
+    rules += [(0 <= getattr(args, k) <= 1, f"--{k.replace('_', '-')} must be in [0, 1]") for k in ("start_e", "end_e")]
+    experiment.check(rules)
 
 
 def linear_schedule(start_e: float, end_e: float, duration: int, t: int) -> float:
@@ -271,35 +153,6 @@ class BatchedQNetwork(nn.Module):
         return x
 
 
-class ReplayMemory:
-    """Preallocated ring buffer of per-agent transitions, stored agent-major so that a sample is already
-    shaped (n_agents, ...) for the batched networks; "dones" holds one shared flag per transition."""
-
-    def __init__(self, capacity: int, n_agents: int, obs_dim: int):
-        self.capacity, self.pos, self.size = capacity, 0, 0
-        shapes = {"obs": (n_agents, capacity, obs_dim), "actions": (n_agents, capacity), "dones": (1, capacity)}
-        shapes |= {"rewards": (n_agents, capacity), "next_obs": (n_agents, capacity, obs_dim)}
-        self.data = {k: np.zeros(s, np.int64 if k == "actions" else np.float32) for k, s in shapes.items()}
-
-    def add(self, **transition) -> None:
-        for k, v in transition.items():
-            self.data[k][:, self.pos] = v
-        self.pos, self.size = (self.pos + 1) % self.capacity, min(self.size + 1, self.capacity)
-
-    def sample(self, rng: np.random.Generator, shape: tuple[int, ...], device: torch.device) -> dict:
-        """Uniform indices of the given shape; every array comes back shaped (n_agents or 1, *shape, ...)."""
-        idx = rng.integers(0, self.size, size=shape)
-        return {k: torch.from_numpy(v[:, idx]).to(device) for k, v in self.data.items()}
-
-    def state_dict(self) -> dict:
-        return {k: torch.from_numpy(v[:, : self.size].copy()) for k, v in self.data.items()} | {"pos": self.pos}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.pos, self.size = state["pos"], state["dones"].shape[1]
-        for k, v in self.data.items():
-            v[:, : self.size] = state[k].numpy()
-
-
 def greedy_actions(q_network: BatchedQNetwork, obs: np.ndarray, device: torch.device) -> np.ndarray:
     """Each agent's argmax action for its own (n_agents, obs_dim) observation row."""
     with torch.inference_mode():
@@ -322,33 +175,25 @@ def td_loss(q_taken, targets, kind: str = "squared", delta: float = 1.0):
 
 
 if __name__ == "__main__":
-    args, given = parse_args()
+    args, given = experiment.parse_args(Args)
     torch.set_num_threads(1)  # tiny batches: one thread is fastest, and parallel runs don't fight
     torch.set_flush_denormal(True)  # Adam's decaying averages of zero gradients turn denormal: slow on CPUs
-    run_name = args.run_name or f"gridworld__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = os.path.join("runs", run_name)
-    checkpoint_path, eval_path = os.path.join(run_dir, "checkpoint.pt"), os.path.join(run_dir, "eval.jsonl")
-    checkpoint = None
-    try:
-        if args.resume and args.run_name:
-            checkpoint, args = load_checkpoint(checkpoint_path, args, given, RESUMABLE)
-        elif any(os.path.exists(os.path.join(run_dir, f)) for f in ("checkpoint.pt", "summary.json")):
-            raise ValueError(f"{run_dir} already holds a run (continue it with --resume, or use another --run-name)")
+    with experiment.one_line_errors():
+        default_name = f"gridworld__{args.exp_name}__{args.seed}__{int(time.time())}"
+        run = experiment.Run(__file__, CHECKPOINT_FORMAT, args, given, default_name)
+        args = run.args
         env, eval_env = make_env(args), make_env(args)
         agents = env.possible_agents
         check_args(args, agents)
-        schedule = envs.malfunction_schedule(args.malfunction_agent, args.malfunction_episode,
-                                             args.later_malfunctions, agents, args.total_episodes)  # fmt: skip
+        schedule = experiment.malfunction_schedule(args, agents)
         # ALGO LOGIC: no relational graph; each agent has its own reward
-        method, algo_config = "IDQN", {}
-        detector = None if args.detection == "oracle" else detection.Detector(args.detection, agents, env.n_rows,
-                                                                           env.n_cols, args.detection_threshold, args.return_threshold)  # fmt: skip
-        lock = take_lock(run_dir)
-    except ValueError as e:
-        fail(e)
-    print(f"run folder: {run_dir}", flush=True)
-    for sig in (signal.SIGTERM, signal.SIGINT):  # stop cleanly: checkpoint at the episode's end, then exit
-        signal.signal(sig, lambda signum, frame: STOP.append(signum))
+        method = "IDQN"
+        config = {"method": method, "env_id": "gridworld", "agents": agents}
+        grid = (env.n_rows, env.n_cols)
+        monitor = detection.monitor(
+            args.detection, schedule, agents, args.detection_threshold, args.return_threshold, grid
+        )
+        run.start(config)
 
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
@@ -361,61 +206,32 @@ if __name__ == "__main__":
     optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=True)
     memory = ReplayMemory(args.buffer_size, n_agents, obs_dim)
     nets, optimizers = {"q_network": q_network, "target_network": target_network}, {"q_network": optimizer}
-
-    # TRY NOT TO MODIFY: the loop state; a checkpoint holds all of it, so that a resumed run continues exactly.
-    episode, global_step, n_updates, eval_lines, wall_time_s, malfunction, tests = 0, 0, 0, 0, 0.0, False, {}
-    window, epsilon_origin = [[0.0] * n_agents, 0, 0.0], 0  # training returns, episodes and loss since the last row
-    failed, named = [], []  # who has failed (the world) and whom the team has reacted to (told, or by its alarms)
-    if checkpoint is None:
-        config = asdict(args) | {"method": method, "env_id": "gridworld", "agents": agents, "script": SCRIPT}
-        with open(os.path.join(run_dir, "config.json"), "w") as f:
-            json.dump(config | {"provenance": provenance()} | algo_config, f, indent=2)
-        open(eval_path, "w").close()
-    else:
-        loop = restore_state(checkpoint, nets, optimizers, memory, rng)
-        episode, global_step, n_updates, eval_lines, wall_time_s, malfunction, tests, window, epsilon_origin = (
-            loop[k] for k in ("episode", "global_step", "n_updates", "eval_lines", "wall_time_s", "malfunction",
-                              "tests", "window", "epsilon_origin"))  # fmt: skip
-        failed, named = loop["failed"], loop["named"]
-        if detector is not None:
-            detector.load_state_dict(loop["detector"])
-        with open(eval_path) as f:
-            kept = f.readlines()[:eval_lines]  # rows written after the checkpoint are redone
-        with open(eval_path + ".tmp", "w") as f:
-            f.writelines(kept)
-        os.replace(eval_path + ".tmp", eval_path)
-    window_returns, window_episodes, window_loss = np.array(window[0]), window[1], window[2]
-    phase = ("before", "after")[malfunction]
-    env.set_malfunction(failed, args.malfunction_mode)
-    eval_env.set_malfunction(failed, args.malfunction_mode)
-    if args.track:
-        import wandb
-
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True, config=vars(args),
-                   name=run_name, id=run_name, resume="allow", save_code=True)  # fmt: skip
-    writer = SummaryWriter(run_dir, purge_step=global_step if checkpoint else None)
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))  # fmt: skip
-    start_time, start_step, start_episode, last_team_return = time.time(), global_step, episode, float("nan")
-    while episode < args.total_episodes:
-        epsilon = linear_schedule(args.start_e, args.end_e, args.exploration_episodes, episode - epsilon_origin)
-        obs = env.reset_array(seed=envs.episode_seed(args.seed, 0, episode))  # random-mode draws resume exactly
+    state = dict(nets=nets, optimizers=optimizers, memory=memory, monitor=monitor)  # what a checkpoint holds
+    loop = run.restore(rng, **state)
+    env.set_malfunction(loop.failed, args.malfunction_mode)
+    eval_env.set_malfunction(loop.failed, args.malfunction_mode)
+    last_row = {}
+    while loop.episode < args.total_episodes:
+        epsilon = linear_schedule(
+            args.start_e, args.end_e, args.exploration_episodes, loop.episode - loop.epsilon_origin
+        )
+        obs = env.reset_array(seed=envs.episode_seed(args.seed, 0, loop.episode))  # random-mode draws resume exactly
         episode_returns = np.zeros(n_agents)
         while True:
             explore = rng.random(n_agents) < epsilon
             actions = rng.integers(n_actions, size=n_agents)
             if not explore.all():
                 actions = np.where(explore, actions, greedy_actions(q_network, obs, device))
-            next_obs, rewards, terminated, truncated, info = env.step_array(actions)
+            next_obs, rewards, terminated, truncated, _ = env.step_array(actions)
             # All resources consumed is terminal; the time limit is not, unless --no-bootstrap-truncated.
             done = terminated or (truncated and not args.bootstrap_truncated)
             memory.add(obs=obs, actions=actions, rewards=rewards, next_obs=next_obs, dones=done)
-            if detector is not None:
-                detector.step(obs, actions, next_obs)
-            obs, episode_returns, global_step = next_obs, episode_returns + rewards, global_step + 1
+            monitor.step(obs, actions, next_obs)
+            obs, episode_returns, loop.global_step = next_obs, episode_returns + rewards, loop.global_step + 1
             if terminated or truncated:
                 break
-        episode += 1
-        window_returns, window_episodes = window_returns + episode_returns, window_episodes + 1
+        loop.episode += 1
+        loop.window.append(episode_returns.tolist())
 
         if memory.size >= args.batch_size:
             batch = memory.sample(rng, (args.train_iterations, args.batch_size), device)
@@ -431,84 +247,50 @@ if __name__ == "__main__":
                 optimizer.zero_grad()
                 loss.backward()
                 optimizer.step()
-            window_loss, n_updates = window_loss + loss.item(), n_updates + args.train_iterations
-        if episode % args.target_network_frequency == 0:
+            loop.window_loss, loop.n_updates = loop.window_loss + loss.item(), loop.n_updates + args.train_iterations
+        if loop.episode % args.target_network_frequency == 0:
             target_network.load_state_dict(q_network.state_dict())
 
-        # TRY NOT TO MODIFY: greedy rows ("eval" every eval_every episodes, "test" before the malfunction and at the
-        # end), the malfunction, logging and checkpoints.
-        kinds = ["eval"] * (episode % args.eval_every == 0)
-        kinds += ["test"] * (episode in (*[e for e, _ in schedule], args.total_episodes))
+        # Greedy rows: "eval" every --eval-every episodes, "test" at each malfunction and at the end.
+        kinds = ["eval"] * (loop.episode % args.eval_every == 0)
+        kinds += ["test"] * (loop.episode in (*[e for e, _ in schedule], args.total_episodes))
         if kinds:
-            returns, length, consumed = envs.greedy_episode(eval_env, lambda o: greedy_actions(q_network, o, device),
-                                                             seed=envs.episode_seed(args.seed, 1, episode))  # fmt: skip
-            train, returns = (
-                dict(zip(agents, (window_returns / window_episodes).tolist(), strict=True)),
-                returns.tolist(),
+            returns, length, consumed = envs.greedy_episode(
+                eval_env,
+                lambda o: greedy_actions(q_network, o, device),
+                seed=envs.episode_seed(args.seed, 1, loop.episode),
             )
-            row = dict(episode=episode, global_step=global_step, phase=phase, team_return=float(np.sum(returns)),
-                       returns=dict(zip(agents, returns, strict=True)), train_team_return=sum(train.values()),
-                       train_returns=train, team_return_std=0.0, n_episodes=1, episode_length=length,
-                       consumed=dict(zip(agents, consumed.tolist(), strict=True)), epsilon=epsilon)  # fmt: skip
-            with open(eval_path, "a") as f:
-                f.writelines(json.dumps({"kind": kind} | row) + "\n" for kind in kinds)
-            eval_lines += len(kinds)
-            if "test" in kinds:
-                tests[phase] = {"kind": "test"} | row
+            summed = np.zeros(n_agents)
+            for episode_return in loop.window:  # in episode order, as a running sum would add them
+                summed = summed + episode_return
+            train = dict(zip(agents, (summed / len(loop.window)).tolist(), strict=True))
+            returns = dict(zip(agents, returns.tolist(), strict=True))
+            row = dict(episode=loop.episode, global_step=loop.global_step, phase=loop.phase)
+            row |= dict(team_return=float(np.sum(list(returns.values()))), returns=returns)
+            row |= dict(train_team_return=sum(train.values()), train_returns=train, team_return_std=0.0, n_episodes=1)
+            row |= dict(
+                episode_length=length, consumed=dict(zip(agents, consumed.tolist(), strict=True)), epsilon=epsilon
+            )
+            run.log_greedy(loop, [{"kind": kind} | row for kind in kinds])
             scalars = {"charts/episodic_return": row["train_team_return"], "charts/epsilon": epsilon}
             scalars |= {f"charts/episodic_return_{a}": r for a, r in train.items()}
-            scalars |= {"charts/SPS": int((global_step - start_step) / (time.time() - start_time))}
-            scalars |= {"losses/td_loss": window_loss / window_episodes, "eval/team_return": row["team_return"]}
-            scalars |= {f"eval/return_{a}": r for a, r in row["returns"].items()}
-            for tag, value in scalars.items():
-                writer.add_scalar(tag, value, global_step)
-            window_returns, window_episodes, window_loss = np.zeros(n_agents), 0, 0.0
-            last_team_return = row["team_return"]
+            scalars |= {"losses/td_loss": loop.window_loss / len(loop.window)}
+            run.scalars(scalars | {f"eval/return_{a}": r for a, r in returns.items()}, loop.global_step)
+            loop.window, loop.window_loss, last_row = [], 0.0, row
 
         for at, agent in schedule:  # the world: an agent breaks down
-            if episode == at:
-                malfunction, phase = True, "after"
-                failed += [agent] if agent else []  # --malfunction-agent none: nobody
-                env.set_malfunction(failed, args.malfunction_mode)
-                eval_env.set_malfunction(failed, args.malfunction_mode)
-        alarm = None if detector is None else detector.episode_end(float(episode_returns.sum()), episode, global_step)
-        told = detector is None and len(named) < len(schedule) and episode == schedule[len(named)][0]
-        if alarm or told:  # the team is told, or finds out
-            named.append(alarm["agent"] if alarm else schedule[len(named)][1])
-            epsilon_origin = episode if args.reset_epsilon else epsilon_origin
+            if loop.episode == at:
+                loop.phase, loop.failed = "after", loop.failed + ([agent] if agent else [])  # none: nobody
+                env.set_malfunction(loop.failed, args.malfunction_mode)
+                eval_env.set_malfunction(loop.failed, args.malfunction_mode)
+        change = monitor.episode_end(loop.episode, float(episode_returns.sum()), loop.global_step)
+        if change:  # the team is told (the oracle), or finds out (a detector's alarm)
+            loop.named, alarm = change
+            loop.epsilon_origin = loop.episode if args.reset_epsilon else loop.epsilon_origin
             if alarm:
-                with open(eval_path, "a") as f:
-                    f.write(json.dumps({"kind": "alarm", "phase": phase} | alarm) + "\n")
-                eval_lines += 1
-                writer.add_scalar("detection/alarm_episode", episode, global_step)
-                detector.rearm()  # and go on watching the others
-            print(f"episode {episode}: {named[-1]} malfunctions, epsilon reset: {args.reset_epsilon}")  # fmt: skip
-        if episode % args.log_every == 0 or episode == args.total_episodes:
-            elapsed = time.time() - start_time
-            rate = (episode - start_episode) / elapsed
-            print(f"{method} seed {args.seed}: episode {episode}/{args.total_episodes} | {rate:.0f} episodes/s | "
-                  f"{(global_step - start_step) / elapsed:.0f} steps/s | epsilon {epsilon:.2f} | greedy team return "
-                  f"{last_team_return:+.0f} | ETA {(args.total_episodes - episode) / rate:.0f} s", flush=True)  # fmt: skip
-        stopping = bool(STOP) and episode < args.total_episodes
-        if stopping or (args.checkpoint_every and episode % args.checkpoint_every == 0 and episode < args.total_episodes):  # fmt: skip
-            window = [window_returns.tolist(), window_episodes, window_loss]
-            loop = dict(episode=episode, global_step=global_step, n_updates=n_updates, eval_lines=eval_lines, tests=tests,
-                        wall_time_s=wall_time_s + time.time() - start_time, malfunction=malfunction, window=window,
-                        epsilon_origin=epsilon_origin, failed=failed, named=named)  # fmt: skip
-            loop |= {"detector": detector.state_dict()} if detector is not None else {}
-            save_checkpoint(checkpoint_path, training_state(args, nets, optimizers, memory, rng, **loop))
-        if stopping:
-            print(f"stopped at episode {episode}; checkpoint written, continue with --resume --run-name {run_name}")
-            sys.exit(130)
+                run.log_alarm(loop, alarm)
+            print(f"episode {loop.episode}: {loop.named[-1]} malfunctions, epsilon reset: {args.reset_epsilon}")
+        run.progress(loop, f"epsilon {epsilon:.2f} | greedy team return {last_row.get('team_return', math.nan):+.0f}")
+        run.checkpoint(loop, rng, **state)
 
-    if args.save_model:  # the greedy policy and what tools/replay.py needs to play it
-        model = {"args": asdict(args), "nets": {"q_network": q_network.state_dict()}, "method": method}
-        save_checkpoint(os.path.join(run_dir, "model.pt"), model | {"episode": episode, "malfunction": malfunction})
-    summary = dict(method=method, env_id="gridworld", seed=args.seed, **tests, total_episodes=args.total_episodes,
-                   malfunction_episode=args.malfunction_episode, wall_time_s=wall_time_s + time.time() - start_time,
-                   global_step=global_step, n_updates=n_updates)  # fmt: skip
-    with open(os.path.join(run_dir, "summary.json"), "w") as f:
-        json.dump(summary, f, indent=2)
-    if not args.keep_checkpoint and os.path.exists(checkpoint_path):
-        os.remove(checkpoint_path)  # the run is complete (summary.json); its checkpoint only held the way there
-    writer.close()
+    run.finish(loop, method, "gridworld", {"nets": {"q_network": q_network.state_dict()}})

@@ -242,3 +242,11 @@ def graph_pair(
         if not graph.coefficients.any():  # every agent's reward (or Q) would count zero times
             raise ValueError(f"relational graph {spec!r}: the {side} graph has no edges (all weights are 0)")
     return pair
+
+
+def graph_now(spec: str, agents: Sequence[str], named: Sequence[str | None], planned: Sequence[str] = ()):
+    """The graph of a team that treats ``named`` as failed, in the order it learned of them (None: a
+    malfunction that hit nobody): entry len(named) of graph_sequence. Before any failure it is the healthy
+    graph, which the presets that depend on the failed agent define from the failure ``planned`` first."""
+    failures = [a for a in named if a] or list(planned)[:1]
+    return graph_sequence(spec, agents, failures)[len(named)]

@@ -9,11 +9,13 @@ The machine may be shared and noisy, so compare entries measured side by side in
     python bench/bench_continuous.py                       # CA-MQF with the defaults, 1 torch thread
     python bench/bench_continuous.py --which ca-mqf iqf --threads 1 2 --episodes 60
     python bench/bench_continuous.py --random-baseline 200 # random policy's return and origin distance
-    python bench/bench_continuous.py --which mqf --threads 1 2 --precision fp32 bf16   # speed options
+    python bench/bench_continuous.py --which mqf --threads 1 2 --precision fp32 bf16   # bf16 matmul ceiling too
 
 For the Q-Functionals it also prints the matmul ceiling: the env steps/s that learning alone would allow
 if every update ran at the batched-matmul rate measured here (one update of four 3x256 Q-Functionals on a
 batch of 512 is about 2.4 GFLOP, one update every 10 env steps), and each run's SPS as a share of it.
+--precision bf16 measures that matmul in bfloat16 too, on its own: the scripts always train in fp32 (their
+--bf16 option was removed with the ablation-only switches), so the runs are fp32 whatever --precision says.
 """
 
 import argparse
@@ -116,8 +118,13 @@ if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--which", nargs="+", default=["ca-mqf"], choices=sorted(SCRIPTS))
     p.add_argument("--threads", nargs="+", type=int, default=[1], help="torch threads to compare")
-    p.add_argument("--precision", nargs="+", default=["fp32"], choices=["fp32", "bf16"],
-                   help="bf16: the QF scripts' --bf16 (autocast in the learning update)")  # fmt: skip
+    p.add_argument(
+        "--precision",
+        nargs="+",
+        default=["fp32"],
+        choices=["fp32", "bf16"],
+        help="the matmul ceiling's precisions (bf16: the batched matmul alone; the runs are fp32)",
+    )
     p.add_argument("--episodes", type=int, default=40, help="100-step episodes per measurement")
     p.add_argument("--learning-starts", type=int, default=600, help="warm-up steps (not timed)")
     p.add_argument("--extra", default="", help="more options for the scripts, e.g. '--n-action-samples 100'")
@@ -138,14 +145,10 @@ if __name__ == "__main__":
     fp32_ceiling = ceiling.get((1, "fp32"), ceiling[next(iter(ceiling))])
     for name in args.which:
         for threads in args.threads:
-            for precision in args.precision:
-                if precision == "bf16" and name == "maddpg":
-                    continue
-                extra = args.extra.split() + ["--bf16"] * (precision == "bf16")
-                r = bench_script(name, args.episodes, args.learning_starts, threads, extra)
-                share = f"{r['sps'] / fp32_ceiling:.0%}" if name != "maddpg" else "—"
-                print(f"{name:8s} {threads:7d} {precision:>5s} {r['sps']:6.0f} {share:>10s} {r['env_ms']:7.3f} "
-                      f"{r['rest_ms']:12.3f}", flush=True)  # fmt: skip
+            r = bench_script(name, args.episodes, args.learning_starts, threads, args.extra.split())
+            share = f"{r['sps'] / fp32_ceiling:.0%}" if name != "maddpg" else "—"
+            row = f"{name:8s} {threads:7d} {'fp32':>5s} {r['sps']:6.0f} {share:>10s} {r['env_ms']:7.3f}"
+            print(f"{row} {r['rest_ms']:12.3f}", flush=True)
     print("'of ceiling': SPS / the fp32 1-thread matmul ceiling above")
     print("ms per env step (the warm-up included): env = env.step, act+learn = choosing actions (greedy of N")
     print("samples + noise), the update every 10 steps (sampling, TD loss, Adam, soft target) and logging")

@@ -327,7 +327,9 @@ def test_bad_detection_is_a_one_line_error(run_main, tmp_path, script):
     code, err = run_main(script, tmp_path, "--detection", "psychic")
     assert code == 2 and "invalid choice 'psychic' for argument '--detection'" in err.strip().splitlines()[-1]
     code, err = run_main(script, tmp_path, "--detection", "behaviour", "--detection-threshold", "0")
-    assert code == 2 and err == "error: --detection-threshold and --return-threshold must be > 0\n"
+    assert code == 2 and err == "error: --detection-threshold must be a finite number > 0\n"
+    code, err = run_main(script, tmp_path, "--detection", "return", "--return-threshold", "-1")
+    assert code == 2 and err == "error: --return-threshold must be a finite number > 0\n"
     assert not (tmp_path / "runs").exists()
 
 
@@ -467,11 +469,14 @@ def small_fit(monkeypatch):
 
 
 @pytest.mark.parametrize("script", ["iqf_mqf_ca.py", "maddpg.py"])
-def test_an_ant_script_with_detection_names_the_failed_leg(monkeypatch, tmp_path, small_fit, script):
+def test_an_ant_script_with_detection_names_the_failed_leg(monkeypatch, tmp_path, small_fit, capsys, script):
     """In this interpreter (the fixture's small fit window reaches the script's detection module). CA-MQF's
     detector finds the zero leg itself; MADDPG's actors, untrained after 300 steps, move too erratically for
-    a 150-step fit, so there the alarm is forced at episode 11 to check how the script reacts to it."""
+    a 150-step fit, so there the alarm is forced at episode 11 to check how the script reacts to it: the team
+    names the leg from the alarm on (CA-MQF: its relational graph switches then, not at the failure)."""
     import runpy
+
+    import relational
 
     extra = ["--n-action-samples", "64"] if script == "iqf_mqf_ca.py" else []
     if script == "maddpg.py":
@@ -485,7 +490,14 @@ def test_an_ant_script_with_detection_names_the_failed_leg(monkeypatch, tmp_path
             return None
 
         monkeypatch.setattr(detection.Detector, "episode_end", forced)
-    argv = [*ANT_TINY, *extra, "--detection", "behaviour", "--replay-action", "executed", "--run-name", "d"]
+    graphs_asked, graph_now = [], relational.graph_now  # the script imports graph_now when it runs
+
+    def recorded(spec, agents, named, planned=()):
+        graphs_asked.append(list(named))
+        return graph_now(spec, agents, named, planned)
+
+    monkeypatch.setattr(relational, "graph_now", recorded)
+    argv = [*ANT_TINY, *extra, "--detection", "behaviour", "--run-name", "d"]
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(sys, "argv", [os.path.join(REPO, script), *argv])
     runpy.run_path(os.path.join(REPO, script), run_name="__main__")
@@ -493,13 +505,14 @@ def test_an_ant_script_with_detection_names_the_failed_leg(monkeypatch, tmp_path
     alarms = [r for r in rows if r["kind"] == "alarm"]
     assert alarms and alarms[0]["agent"] == "agent_1" and alarms[0]["phase"] == "after"
     assert 10 < alarms[0]["episode"] <= 13  # within three 30-step episodes of the failure at episode 10
+    assert f"episode {alarms[0]['episode']}: the detector names agent_1" in capsys.readouterr().out
     import torch
 
-    ckpt = torch.load(tmp_path / "runs" / "d" / "checkpoint.pt", weights_only=True)
-    assert ckpt["loop"]["named"] == [1]
-    actions = ckpt["memory"]["actions"][1]  # agent_1's stored actions: zero only after the alarm
-    after_alarm = alarms[0]["global_step"] - (ckpt["loop"]["global_step"] - len(actions))
-    assert (actions[after_alarm:] == 0).all() and (actions[: 10 * 30] != 0).all()
+    ckpt = torch.load(tmp_path / "runs" / "d" / "checkpoint.pt", weights_only=True)  # episode 15
+    assert ckpt["loop"]["failed"] == ckpt["loop"]["named"] == ckpt["monitor"]["named"] == ["agent_1"]
+    assert ckpt["monitor"]["detector"]["moves"]["ignored"] == [1]  # rearmed: it watches the other legs
+    # CA-MQF asks for the graph at the start (nobody named) and at the alarm; MADDPG has none
+    assert graphs_asked == ([[], ["agent_1"]] if script == "iqf_mqf_ca.py" else [])
 
 
 def test_a_run_resumed_while_a_candidate_waits_writes_the_same_log(monkeypatch, tmp_path, small_fit):
@@ -517,7 +530,7 @@ def test_a_run_resumed_while_a_candidate_waits_writes_the_same_log(monkeypatch, 
     monkeypatch.setattr(sys, "argv", [*argv, "--run-name", "full"])
     runpy.run_path(script, run_name="__main__")
     full = tmp_path / "runs" / "full"
-    moves = torch.load(full / "checkpoint.pt", weights_only=True)["loop"]["detector"]["moves"]
+    moves = torch.load(full / "checkpoint.pt", weights_only=True)["monitor"]["detector"]["moves"]
     assert moves["candidate"] is not None and 0 < len(moves["window"]) < 45  # pending at the checkpoint
     shutil.copytree(full, tmp_path / "runs" / "cut")
     os.remove(tmp_path / "runs" / "cut" / "summary.json")
@@ -609,7 +622,8 @@ def test_a_second_leg_fails_later_in_an_ant_run(tmp_path, script):
     rows = [json.loads(line) for line in (tmp_path / "runs" / "two" / "eval.jsonl").read_text().splitlines()]
     assert [r["episode"] for r in rows if r["kind"] == "test"] == [10, 12, 16]
     ckpt = torch.load(tmp_path / "runs" / "two" / "checkpoint.pt", weights_only=True)  # episode 14
-    assert ckpt["loop"]["named"] == [1, 3] and len(ckpt["lock_angles"]) == 4
+    assert ckpt["loop"]["failed"] == ckpt["loop"]["named"] == ["agent_1", "agent_3"]
+    assert len(ckpt["loop"]["lock_angles"]) == 4  # the two locked legs' two joints each
     bad = subprocess.run([sys.executable, os.path.join(REPO, script), *argv[:-1], "bad", "--later-malfunctions",
                           "agent_1@12"], cwd=tmp_path, capture_output=True, text=True, timeout=300)  # fmt: skip
     assert bad.returncode == 2 and "an agent can malfunction only once" in bad.stderr

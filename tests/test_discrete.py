@@ -17,6 +17,7 @@ import torch
 
 import idqn
 import vdn_ca
+from buffers import ReplayMemory
 from relational import graph_pair
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -128,7 +129,7 @@ def test_batched_network_is_one_independent_mlp_per_agent():
 
 
 def test_replay_memory_wraps_and_samples_agent_major():
-    memory = vdn_ca.ReplayMemory(3, 4, 2)
+    memory = ReplayMemory(3, 4, 2)
     for t in range(5):
         obs = np.full((4, 2), t, np.float32)
         memory.add(obs=obs, actions=np.arange(4), rewards=np.full(4, t), next_obs=obs + 1, dones=t == 4)
@@ -173,6 +174,9 @@ def test_smoke_run_writes_the_logging_contract(tmp_path, script, extra, method):
     # replay the saved policy (malfunction applied) into a GIF
     replay = main("tools/replay.py", str(run_dir / "model.pt"), "--out", "ep.gif", cwd=tmp_path)
     assert "malfunction: True" in replay.stdout and (tmp_path / "ep.gif").stat().st_size > 0
+    # the last checkpoint (episode 30, kept) is after the malfunction too: its loop state says so
+    replay = main("tools/replay.py", str(run_dir / "checkpoint.pt"), cwd=tmp_path)
+    assert "malfunction: True" in replay.stdout
 
 
 @pytest.mark.parametrize("reset", [True, False])
@@ -277,16 +281,17 @@ def test_resume_from_a_missing_or_corrupt_checkpoint_changes_nothing(tmp_path):
     [
         (["--relational-graph", "blue_priority"], "unknown relational graph"),
         (["--relational-graph", "self|self,purple>green"], "unknown agent 'purple'"),
-        (["--malfunction-agent", "purple"], "--malfunction-agent must be one of"),
-        (["--malfunction-episode", "30000"], "--malfunction-episode must be below --total-episodes"),
+        (["--malfunction-agent", "purple"], "--malfunction-agent must be one of blue, red, orange, green, none"),
+        (["--malfunction-episode", "30000"], "--malfunction-episode must lie in (0, --total-episodes)"),
+        (["--malfunction-episode", "0"], "--malfunction-episode must lie in (0, --total-episodes)"),
         (["--td-loss", "cubic"], "invalid choice 'cubic' for argument '--td-loss'"),
         (["--seed", "x"], "--seed"),
         (["--sed", "3"], "Unrecognized options: --sed"),
-        (["--total-episodes", "0"], "--total-episodes must be positive"),
-        (["--batch-size", "-1"], "--batch-size must be positive"),
-        (["--exploration-episodes", "0"], "--exploration-episodes must be positive"),
-        (["--learning-rate", "0"], "--learning-rate must be positive"),
-        (["--huber-delta", "0"], "--huber-delta must be positive"),
+        (["--total-episodes", "0"], "--total-episodes must be >= 1"),
+        (["--batch-size", "-1"], "--batch-size must be >= 1"),
+        (["--exploration-episodes", "0"], "--exploration-episodes must be >= 1"),
+        (["--learning-rate", "0"], "--learning-rate must be a finite number > 0"),
+        (["--huber-delta", "0"], "--huber-delta must be a finite number > 0"),
         (["--gamma", "1.5"], "--gamma must be in [0, 1]"),
         (["--layout", "*..*/.bq./*..*"], "unknown letter 'q'"),
         (["--resume"], "--resume needs --run-name"),

@@ -190,3 +190,32 @@ def test_replay_refuses_what_is_not_a_model_of_the_four_scripts(tmp_path, conten
                           text=True, timeout=120)  # fmt: skip
     assert proc.returncode == 2 and proc.stderr.startswith("error: ") and message in proc.stderr
     assert proc.stderr.count("\n") == 1
+
+
+NETS = {"idqn.py": "q_network", "vdn_ca.py": "q_network", "iqf_mqf_ca.py": "qf", "maddpg.py": "actor"}
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+@pytest.mark.parametrize(
+    "content,message",
+    [
+        ({}, "args"),  # a weights-only file of the right script and format, but no options
+        ({"args": [1, 2]}, "args"),
+        ({"args": {}}, "nets"),
+        ({"args": {}, "nets": {}}, "NET"),  # no network to play
+        ({"args": {}, "nets": "weights"}, "nets"),
+        ({"args": {"no_such_option": 1}, "nets": {"NET": {}}}, "no_such_option"),
+        ({"args": {}, "nets": {"NET": {"weight": torch.zeros(1)}}}, "does not fit"),  # other tensors
+    ],
+)
+def test_replay_of_a_file_that_lacks_what_it_reads_is_a_one_line_error(run_main, tmp_path, script, content, message):
+    """A model.pt / checkpoint.pt of the right script and format, with a key replay.py reads missing or wrong."""
+    module = __import__(script[: -len(".py")])
+    net = NETS[script]
+    if "nets" in content and isinstance(content["nets"], dict):
+        content = content | {"nets": {net if k == "NET" else k: v for k, v in content["nets"].items()}}
+    torch.save({"script": script, "format": module.CHECKPOINT_FORMAT} | content, tmp_path / "model.pt")
+    code, err = run_main("tools/replay.py", tmp_path, str(tmp_path / "model.pt"))
+    assert code == 2 and err.startswith("error: ") and err.count("\n") == 1 and "Traceback" not in err
+    assert message.replace("NET", net) in err and "model.pt" in err
+    assert sorted(os.listdir(tmp_path)) == ["model.pt"]

@@ -187,7 +187,9 @@ def test_smoke_run_follows_the_logging_contract(runs):
     model = torch.load(run / "model.pt", weights_only=True)["nets"]
     assert model["actor"]["weights.0"].shape == (4, 42, 32)
     assert model["critic"]["weights.0"].shape == (4, 4 * 42 + 4 * 2, 32)  # all observations + actions
-    assert "SPS" in results[0][1] and "ETA" in results[0][1]
+    progress = [line for line in results[0][1].splitlines() if line.startswith("a: episode ")]
+    assert [line.split(" | ")[0] for line in progress] == ["a: episode 2/6", "a: episode 4/6", "a: episode 6/6"]
+    assert all("episodes/s" in line and "steps/s" in line and "ETA" in line for line in progress)
     assert any(f.startswith("events.out.tfevents") for f in os.listdir(run))
     replay = subprocess.run([sys.executable, os.path.join(os.path.dirname(SCRIPT), "tools", "replay.py"),
                              str(run / "model.pt"), "--out", "a.mp4"], cwd=cwd, capture_output=True, text=True,
@@ -223,11 +225,20 @@ def test_resume_equals_uninterrupted(runs):
     "argv,message",
     [
         (["--critic-input", "rgb"], "invalid choice 'rgb' for argument '--critic-input'"),
-        (["--actor-learning-rate", "0"], "--actor-learning-rate and --huber-delta must be > 0"),
-        (["--malfunction-agent", "agent_9"], "--malfunction-agent must be one of"),
+        (["--actor-learning-rate", "0"], "--actor-learning-rate must be a finite number > 0"),
+        (["--learning-rate", "nan"], "--learning-rate must be a finite number > 0"),
+        (["--malfunction-agent", "agent_9"], "--malfunction-agent must be one of agent_0, agent_1, agent_2, agent_3"),
+        (["--tau", "1.5"], "--tau must lie in (0, 1]"),
+        (["--exploration-noise", "inf"], "--exploration-noise must be a finite number >= 0"),
+        (["--train-frequency", "0"], "--train-frequency must be >= 1"),
+        (
+            ["--malfunction-mode", "weak", "--malfunction-strength", "2"],
+            "--malfunction-strength must lie in [0, 1] for weak",
+        ),
+        (["--replay-action", "executed"], "Unrecognized options: --replay-action"),  # removed (issue 35)
         (["--resume"], "--resume needs --run-name"),
         (["--resume", "--run-name", "missing"], "no checkpoint at"),
-        (["--huber-delta", "-1"], "--huber-delta must be > 0"),
+        (["--huber-delta", "-1"], "--huber-delta must be a finite number > 0"),
     ],
 )
 def test_bad_input_exits_2_with_one_line(run_main, tmp_path, argv, message):

@@ -1,5 +1,6 @@
 """iqf_mqf_ca.py: bases, greedy selection, the IQF / MQF / CA-MQF losses, and the experiment shell."""
 
+import importlib
 import json
 import math
 import os
@@ -11,11 +12,11 @@ import numpy as np
 import pytest
 import torch
 
+import iqf_mqf_ca
+from buffers import JointReplayMemory
 from iqf_mqf_ca import (
     Basis,
-    ReplayMemory,
     StackedQFunctionals,
-    clip_gradients,
     greedy_actions,
     max_q,
     multi_indices,
@@ -194,7 +195,7 @@ def test_learning_finds_each_agents_best_action_from_the_team_reward(mixing):
 
 
 def test_one_shared_index_set_gives_every_agent_the_same_time_steps():
-    memory = ReplayMemory(capacity=50, n_agents=4, obs_dim=3, act_dim=2)
+    memory = JointReplayMemory(capacity=50, n_agents=4, obs_dim=3, act_dim=2)
     for t in range(70):  # wraps around
         obs = np.full((4, 3), t, np.float32) + np.arange(4)[:, None] / 10  # agent j at step t: t + j/10
         memory.add(obs, np.full((4, 2), t), float(t), obs + 1, t % 7 == 0)
@@ -207,7 +208,7 @@ def test_one_shared_index_set_gives_every_agent_the_same_time_steps():
         assert torch.allclose(batch["next_obs"][j, :, 0], t + 1 + j / 10)
         assert torch.equal(batch["actions"][j, :, 0], t)
     assert torch.equal(batch["terminated"], (t % 7 == 0).float())
-    restored = ReplayMemory(capacity=50, n_agents=4, obs_dim=3, act_dim=2)
+    restored = JointReplayMemory(capacity=50, n_agents=4, obs_dim=3, act_dim=2)
     restored.load_state_dict(memory.state_dict())
     assert np.array_equal(restored.obs, memory.obs) and restored.pos == memory.pos
 
@@ -252,24 +253,18 @@ def test_td_terms_by_hand():
     assert q.tolist() == [1 + 0.75, 2 + 1.0] and y.tolist() == [1 + 0.5 * (10 + 7.5), -1.0]
 
 
-def test_next_value_max_double_and_top_mean_by_hand():
+def test_next_value_max_and_top_mean_by_hand():
     basis = Basis("polynomial", 1, 1)  # features (1, a)
     samples = torch.tensor([[-1.0], [0.0], [1.0]])
     target_coeffs = torch.tensor([[[0.0, 2.0]]])  # Q'(s', a) = 2a: values -2, 0, 2
-    online_coeffs = torch.tensor([[[0.0, -1.0]]])  # the online net prefers a = -1
-    assert next_value(target_coeffs, None, samples, basis, "max", 0.01).item() == 2.0
-    assert next_value(target_coeffs, online_coeffs, samples, basis, "double", 0.01).item() == -2.0
-    assert next_value(target_coeffs, None, samples, basis, "top-mean", 0.5).item() == 1.0  # top 2 of 3
-    assert next_value(target_coeffs, None, samples, basis, "top-mean", 0.01).item() == 2.0  # at least one
-
-
-def test_clip_gradients_by_hand():
-    w = torch.nn.Parameter(torch.zeros(2))
-    w.grad = torch.tensor([3.0, 4.0])
-    assert clip_gradients([w], None).item() == pytest.approx(5.0) and w.grad.tolist() == [3.0, 4.0]
-    assert clip_gradients([w], 1.0).item() == pytest.approx(5.0)
-    assert w.grad.tolist() == pytest.approx([0.6, 0.8], rel=1e-5)
-    assert clip_gradients([w], 10.0).item() == pytest.approx(1.0) and w.grad.tolist() == pytest.approx([0.6, 0.8])
+    assert next_value(target_coeffs, samples, basis, "max", 0.01).item() == 2.0
+    assert next_value(target_coeffs, samples, basis, "top-mean", 0.5).item() == 1.0  # top 2 of 3
+    assert next_value(target_coeffs, samples, basis, "top-mean", 0.01).item() == 2.0  # at least one
+    assert next_value(target_coeffs, samples, basis, "top-mean", 1.0).item() == 0.0  # all: the mean
+    # per agent and per transition: (n_agents 2, B 2, K) -> (2, 2)
+    two = torch.tensor([[[0.0, 2.0], [1.0, -1.0]], [[3.0, 0.0], [0.0, 0.0]]])
+    assert next_value(two, samples, basis, "max", 0.01).tolist() == [[2.0, 2.0], [3.0, 0.0]]
+    assert next_value(two, samples, basis, "top-mean", 0.5).tolist() == [[1.0, 1.5], [3.0, 0.0]]
 
 
 # --- the experiment -------------------------------------------------------------------------------------
@@ -319,13 +314,29 @@ def test_ca_mqf_smoke_run_writes_the_logging_contract(ca_run):
     assert "CA-MQF, malfunction: True; 2 episodes" in replay.stdout and (ca_run / "a.mp4").stat().st_size > 0
 
 
+def test_replay_plays_a_checkpoint_with_the_locked_leg_it_had(ca_run):
+    """checkpoint.pt (episode 4, after the lock at episode 3): the failed legs and their held angles come from its
+    loop state; with --healthy the same policy plays without them."""
+    ckpt = torch.load(ca_run / "runs" / "a" / "checkpoint.pt", weights_only=True)
+    assert ckpt["loop"]["phase"] == "after" and ckpt["loop"]["failed"] == ["agent_1"]
+    assert len(ckpt["loop"]["lock_angles"]) == 2  # agent_1's hip and ankle
+    replay = [sys.executable, os.path.join(os.path.dirname(SCRIPT), "tools", "replay.py")]
+    out = {}
+    for extra in ([], ["--healthy"]):
+        cmd = [*replay, str(ca_run / "runs" / "a" / "checkpoint.pt"), *extra]
+        proc = subprocess.run(cmd, cwd=ca_run, capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr
+        out[bool(extra)] = proc.stdout
+    assert "malfunction: True; 1 episodes" in out[False] and "malfunction: False; 1 episodes" in out[True]
+
+
 @pytest.mark.parametrize(
     "algo,method,options,top_fraction",
     [
         ("iqf", "IQF", ["--basis", "fourier", "--target-value", "max", "--td-loss", "huber"], 0.1),
         ("iqf", "IQF", ["--top-fraction", "0.05"], 0.05),
         ("mqf", "MQF", ["--basis", "legendre", "--tau-per", "env-step"], 0.01),
-        ("mqf", "MQF", ["--bf16", "--tau-per", "update", "--target-value", "double", "--max-grad-norm", "1"], 0.01),
+        ("mqf", "MQF", ["--tau-per", "update", "--target-value", "max", "--td-loss", "squared"], 0.01),
     ],
 )
 def test_iqf_and_mqf_smoke_runs_with_other_bases_and_a_locked_leg(tmp_path, algo, method, options, top_fraction):
@@ -361,7 +372,8 @@ def test_resume_equals_uninterrupted(ca_run, tmp_path, run_main):
 
 
 def test_diagnostics_reach_tensorboard(tmp_path):
-    """Every 100 updates: the loss, its squared-error equivalent, Q_tot, the target, the reward, the norm."""
+    """Every 100 updates: the loss, its squared-error equivalent, Q_tot, the target, the reward, the gradient's
+    norm (a diagnostic only: nothing clips it)."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     run(tmp_path, "--algo", "mqf", "--run-name", "d", "--td-loss", "huber", *TINY, "--train-frequency", "1")
@@ -373,14 +385,17 @@ def test_diagnostics_reach_tensorboard(tmp_path):
         assert len(values) == 1 and np.isfinite(values[0])
     huber, mse = events.Scalars("losses/td_loss")[0].value, events.Scalars("losses/td_loss_mse")[0].value
     assert huber <= mse / 2 + 1e-6  # Huber (delta 1) never exceeds half the squared error
+    assert events.Scalars("losses/grad_norm")[0].value > 0
 
 
-def test_executed_replay_action_is_zero_for_the_failed_leg(tmp_path):
-    run(tmp_path, "--algo", "ca-mqf", "--run-name", "e", "--replay-action", "executed", *TINY)
+def test_the_replay_memory_holds_the_chosen_action_of_the_failed_leg(tmp_path):
+    """The zero malfunction zeroes the failed leg's torque in the env; the memory keeps what the agent chose."""
+    run(tmp_path, "--algo", "ca-mqf", "--run-name", "e", "--malfunction-mode", "zero", *TINY)
     ckpt = torch.load(tmp_path / "runs" / "e" / "checkpoint.pt", weights_only=True)  # at episode 4
     actions, steps = ckpt["memory"]["actions"], 3 * 30  # three healthy 30-step episodes first
     assert ckpt["loop"]["episode"] == 4 and actions.shape[1] == 4 * 30  # no flip in these short episodes
-    assert (actions[1, steps:] == 0).all() and (actions[1, :steps] != 0).all()
+    assert ckpt["loop"]["failed"] == ckpt["loop"]["named"] == ["agent_1"]
+    assert (actions[1, steps:] != 0).all() and (actions[1, :steps] != 0).all()
     assert (actions[[0, 2, 3], steps:] != 0).all()
 
 
@@ -398,18 +413,19 @@ def test_branching_mqf_and_ca_mqf_from_one_checkpoint_equals_the_full_runs(ca_ru
     assert branched["before"] == full["before"] and branched["after"] == full["after"]
 
 
-def test_a_branch_may_change_the_stabilisers_after_the_malfunction(tmp_path):
-    """--max-grad-norm / --target-value act from the branch point on: the same healthy rows, another after-phase."""
+def test_a_branch_may_change_the_target_value_after_the_malfunction(tmp_path):
+    """--target-value acts from the branch point on: the same healthy rows, another after-phase. (With the
+    default 1% of TINY's 64 sampled actions, top-mean would average one value, the max: hence --top-fraction.)"""
     source = [*TINY, "--train-frequency", "1", "--target-value", "max"]
     run(tmp_path, "--algo", "mqf", "--run-name", "mqf", "--malfunction-checkpoint", *source)
     branch = ["--branch-from", "runs/mqf/malfunction.pt", *TINY, "--train-frequency", "1"]
-    run(tmp_path, "--algo", "mqf", "--run-name", "top", *branch, "--target-value", "top-mean", "--max-grad-norm", "0.1")
+    run(tmp_path, "--algo", "mqf", "--run-name", "top", *branch, "--target-value", "top-mean", "--top-fraction", "0.5")
     full, top = read_rows(tmp_path / "runs" / "mqf"), read_rows(tmp_path / "runs" / "top")
     before = [r for r in full if r["phase"] == "before"]
     assert before and [r for r in top if r["phase"] == "before"] == before
     assert [r for r in top if r["phase"] == "after"] != [r for r in full if r["phase"] == "after"]
     config = json.loads((tmp_path / "runs" / "top" / "config.json").read_text())
-    assert config["target_value"] == "top-mean" and config["max_grad_norm"] == 0.1
+    assert config["target_value"] == "top-mean" and config["top_fraction"] == 0.5 and "max_grad_norm" not in config
     run(tmp_path, "--algo", "mqf", "--run-name", "noisy", *branch, "--malfunction-mode", "noisy", "--malfunction-strength", "1.0")  # fmt: skip
     assert [r for r in read_rows(tmp_path / "runs" / "noisy") if r["phase"] == "before"] == before
     config = json.loads((tmp_path / "runs" / "noisy" / "config.json").read_text())
@@ -420,7 +436,7 @@ def test_bad_branches_are_refused_and_write_nothing(ca_run, run_main, tmp_path):
     shutil.copytree(ca_run / "runs", tmp_path / "runs")
     later = str(tmp_path / "runs" / "a" / "checkpoint.pt")  # episode 4, after the malfunction at 3
     code, err = run_main("iqf_mqf_ca.py", tmp_path, *CA[:-1], "b", "--branch-from", later, *TINY)
-    assert code == 2 and "episode 4, not a malfunction.pt" in err.strip().splitlines()[-1]
+    assert code == 2 and "is a checkpoint, not a malfunction.pt" in err.strip().splitlines()[-1]
     foreign = tmp_path / "maddpg.pt"
     torch.save({"script": "maddpg.py", "args": {}, "episode": 3}, foreign)
     code, err = run_main("iqf_mqf_ca.py", tmp_path, "--run-name", "b", "--branch-from", str(foreign), *TINY)
@@ -445,12 +461,23 @@ def test_bad_branches_are_refused_and_write_nothing(ca_run, run_main, tmp_path):
         (["--relational-graph", "nonsense"], "unknown relational graph 'nonsense'"),
         (["--rank", "0"], "--rank must be >= 1"),
         (["--n-action-samples", "0"], "--n-action-samples must be >= 1"),
-        (["--malfunction-agent", "agent_9"], "--malfunction-agent must be one of ['agent_0'"),
+        (["--malfunction-agent", "agent_9"], "--malfunction-agent must be one of agent_0, agent_1, agent_2, agent_3"),
         (["--malfunction-mode", "melt"], "invalid choice 'melt' for argument '--malfunction-mode'"),
         (["--resume"], "--resume needs --run-name"),
         (["--resume", "--run-name", "missing"], "no checkpoint at runs/missing/checkpoint.pt"),
-        (["--huber-delta", "0"], "--huber-delta must be > 0"),
-        (["--max-grad-norm", "-1"], "--max-grad-norm must be > 0"),
+        (["--huber-delta", "0"], "--huber-delta must be a finite number > 0"),
+        (["--learning-rate", "inf"], "--learning-rate must be a finite number > 0"),
+        (["--tau", "0"], "--tau must lie in (0, 1]"),
+        (["--exploration-noise", "-0.1"], "--exploration-noise must be a finite number >= 0"),
+        (
+            ["--malfunction-episode", "6", "--total-episodes", "6"],
+            "--malfunction-episode must lie in (0, --total-episodes)",
+        ),
+        (["--buffer-size", "16", "--batch-size", "32"], "--buffer-size must be >= --batch-size"),
+        (["--max-grad-norm", "1"], "Unrecognized options: --max-grad-norm"),  # removed (issue 35)
+        (["--bf16"], "Unrecognized options: --bf16"),
+        (["--target-value", "double"], "invalid choice 'double' for argument '--target-value'"),
+        (["--replay-action", "executed"], "Unrecognized options: --replay-action"),
         (["--top-fraction", "1.5"], "--top-fraction must lie in (0, 1]"),
         (["--branch-from", "nowhere.pt"], "no checkpoint at nowhere.pt"),
     ],
@@ -500,3 +527,69 @@ def test_inspect_q_reads_a_checkpoint_and_recomputes_its_q(ca_run, run_main, tmp
     (tmp_path / "bad.pt").write_bytes(b"garbage")
     code, err = run_main("tools/inspect_q.py", tmp_path, str(tmp_path / "bad.pt"))
     assert code == 2 and "cannot read" in err and "Traceback" not in err
+
+
+def a_checkpoint(hidden_size: int = 8, **changes) -> dict:
+    """A small iqf_mqf_ca.py checkpoint.pt as inspect_q reads it: options, both networks, replay memory, loop."""
+    args = iqf_mqf_ca.Args(hidden_size=hidden_size)
+    basis = Basis(args.basis, 2, args.rank)
+    memory = JointReplayMemory(30, 4, 5, 2)
+    rng = np.random.default_rng(0)
+    for _ in range(40):  # wraps around
+        memory.add(rng.normal(size=(4, 5)), rng.uniform(-1, 1, (4, 2)), rng.normal(), rng.normal(size=(4, 5)), 0.0)
+    nets = {k: StackedQFunctionals(4, 5, basis.n_features, args.hidden_size).state_dict() for k in ("qf", "target")}
+    ckpt = {"script": iqf_mqf_ca.SCRIPT, "format": iqf_mqf_ca.CHECKPOINT_FORMAT, "args": vars(args), "nets": nets}
+    return ckpt | {"memory": memory.state_dict(), "loop": {"episode": 7}} | changes
+
+
+def test_inspect_q_reads_the_file_itself_weights_only(tmp_path, monkeypatch):
+    """It needs no loader of iqf_mqf_ca.py's (the experiment shell moves out of the script)."""
+    monkeypatch.delattr(iqf_mqf_ca, "load_checkpoint", raising=False)
+    monkeypatch.delitem(sys.modules, "inspect_q", raising=False)  # a fresh import, without that loader
+    monkeypatch.syspath_prepend(os.path.join(os.path.dirname(SCRIPT), "tools"))
+    inspect_q = importlib.import_module("inspect_q")
+    torch.save(a_checkpoint(), tmp_path / "checkpoint.pt")
+    r = inspect_q.inspect(inspect_q.Args(str(tmp_path / "checkpoint.pt"), last=10, n_action_samples=16))
+    assert r["episode"] == 7 and r["n_transitions"] == 10 and len(r["q_taken"]) == 4
+    assert all(0 <= a <= 1 for a in r["greedy_abs_action"]) and len(r["target_max_q"]) == 4
+
+
+@pytest.mark.parametrize(
+    "content,message",
+    [
+        ("model", "needs a checkpoint.pt or malfunction.pt"),  # --save-model's file: the policy, no replay memory
+        ({"script": "vdn_ca.py", "format": 4}, "vdn_ca.py"),
+        ("other format", "format"),
+        ([1, 2, 3], "iqf_mqf_ca.py"),
+        ("exploit", "cannot read"),
+        ("missing", "no checkpoint at"),
+        ("no target", "target"),
+        ("no loop", "loop"),
+        ("no args", "args"),
+        ("short memory", "memory"),
+        ("wrong shapes", "does not fit"),
+    ],
+)
+def test_inspect_q_on_a_file_it_cannot_use_is_a_one_line_error(run_main, tmp_path, content, message):
+    class Exploit:  # unpickling this would create a file
+        def __reduce__(self):
+            return (os.system, (f"touch {tmp_path / 'pwned'}",))
+
+    path, ckpt = tmp_path / "x.pt", a_checkpoint()
+    model = {k: ckpt[k] for k in ("script", "format", "args")} | {"nets": {"qf": ckpt["nets"]["qf"]}, "episode": 7}
+    contents = {
+        "model": model | {"method": "CA-MQF", "malfunction": True, "lock_angles": None},
+        "other format": ckpt | {"format": iqf_mqf_ca.CHECKPOINT_FORMAT + 1},
+        "exploit": ckpt | {"payload": Exploit()},
+        "no target": ckpt | {"nets": {"qf": ckpt["nets"]["qf"]}},
+        "no loop": {k: v for k, v in ckpt.items() if k != "loop"},
+        "no args": {k: v for k, v in ckpt.items() if k != "args"},
+        "short memory": ckpt | {"memory": {k: v for k, v in ckpt["memory"].items() if k != "pos"}},
+        "wrong shapes": ckpt | {"nets": ckpt["nets"] | {"target": a_checkpoint(hidden_size=4)["nets"]["qf"]}},
+    }
+    if content != "missing":
+        torch.save(contents.get(content, content) if isinstance(content, str) else content, path)
+    code, err = run_main("tools/inspect_q.py", tmp_path, str(path))
+    assert code == 2 and err.startswith("error: ") and err.count("\n") == 1 and "Traceback" not in err
+    assert message in err and str(path) in err
+    assert not (tmp_path / "pwned").exists()

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from relational import PRESETS, RelationalGraph, graph_pair, graph_sequence, team_reward, team_value
+from relational import PRESETS, RelationalGraph, graph_now, graph_pair, graph_sequence, team_reward, team_value
 
 GRID = ("blue", "red", "orange", "green")
 ANT = ("agent_0", "agent_1", "agent_2", "agent_3")
@@ -174,3 +174,25 @@ def test_presets_compose_over_several_failed_agents():
         graph_sequence("vdn", GRID, ["green", "green"])
     with pytest.raises(ValueError, match="unknown malfunctioning agent 'pink'"):
         graph_sequence("vdn", GRID, ["green", "pink"])
+
+
+def test_the_graph_now_follows_whom_the_team_treats_as_failed():
+    """graph_now: the scripts' graph at any point of a run, from the agents named so far (in the order the team
+    learned of them) and, before any, the failures planned (which the healthy graph of some presets needs)."""
+    planned = ["agent_1", "agent_3"]
+    sequence = graph_sequence("drop_malfunctioning", ANT, planned)
+    assert graph_now("drop_malfunctioning", ANT, [], planned) == sequence[0]
+    assert graph_now("drop_malfunctioning", ANT, ["agent_1"], planned) == sequence[1]
+    assert graph_now("drop_malfunctioning", ANT, ["agent_1", "agent_3"], planned) == sequence[2]
+    # a detector that names the legs the other way round: the graph of the team it told
+    np.testing.assert_allclose(
+        graph_now("drop_malfunctioning", ANT, ["agent_3"], planned).coefficients, [1, 1, 1, 0.25]
+    )
+    # green_priority's healthy graph is built from the failure planned first; it switches once
+    before, after = graph_pair("green_priority", GRID, "green")
+    assert graph_now("green_priority", GRID, [], ["green"]) == before
+    assert graph_now("green_priority", GRID, ["green"], ["green"]) == after
+    np.testing.assert_allclose(after.coefficients, [1, 1, 1, 4])
+    # a malfunction that hits nobody (--malfunction-agent none): the team still switches to the after-graph
+    assert graph_now("vdn", GRID, [None], []) == graph_pair("vdn", GRID, None)[1]
+    assert graph_now("green_priority", GRID, [None], []) == graph_pair("green_priority", GRID, None)[1]

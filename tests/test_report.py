@@ -611,6 +611,58 @@ def test_report_skips_a_run_whose_log_has_duplicated_or_backward_rows(tmp_path):
     assert [r["run_name"] for r in rows] == ["gridworld__vdn__1"]
 
 
+# ---------------------------------------------------------------- malformed logs: a warning or a one-line error
+def no_traceback(proc):
+    assert "Traceback" not in proc.stderr, proc.stderr
+    return proc
+
+
+def test_an_eval_line_that_is_json_but_not_an_object_is_ignored_with_a_warning(tmp_path):
+    runs = tmp_path / "runs"
+    grid_run(runs, "g__vdn__1", "VDN", 1, [6.0] * 4, [1.0] * 4, tail="[1, 2]\n3\n")
+    grid_run(runs, "g__vdn__2", "VDN", 2, [6.0] * 4, [3.0] * 4)
+    proc = no_traceback(run_report(runs, tmp_path / "out", "--no-figures"))
+    assert proc.returncode == 0, proc.stderr
+    assert "g__vdn__1/eval.jsonl: line 21 is a JSON list, not an object; ignored" in proc.stderr
+    assert "g__vdn__1/eval.jsonl: line 22 is a JSON number, not an object; ignored" in proc.stderr
+    rows = {r["run_name"]: r for r in read_csv(tmp_path / "out" / "runs.csv")}
+    assert set(rows) == {"g__vdn__1", "g__vdn__2"}  # the run is kept, with its 20 rows
+    assert rows["g__vdn__1"]["final"] == rows["g__vdn__2"]["final"]
+    messages = []
+    assert len(report.read_jsonl(runs / "g__vdn__1" / "eval.jsonl", messages.append)) == 20 and len(messages) == 2
+
+
+def test_a_row_whose_episode_is_not_a_number_skips_the_run_with_a_warning(tmp_path):
+    runs = tmp_path / "runs"
+    grid_run(runs, "g__vdn__1", "VDN", 1, [6.0] * 4, [1.0] * 4)
+    d = grid_run(runs, "g__vdn__2", "VDN", 2, [6.0] * 4, [3.0] * 4)
+    lines = (d / "eval.jsonl").read_text().splitlines()
+    lines[10] = json.dumps(json.loads(lines[10]) | {"episode": "110"})
+    (d / "eval.jsonl").write_text("\n".join(lines) + "\n")
+    proc = no_traceback(run_report(runs, tmp_path / "out", "--no-figures"))
+    assert proc.returncode == 0, proc.stderr
+    assert 'g__vdn__2: eval.jsonl has a non-numeric episode "110" in row 11; run skipped' in proc.stderr
+    assert [r["run_name"] for r in read_csv(tmp_path / "out" / "runs.csv")] == ["g__vdn__1"]
+    assert "Skipped (incomplete, no summary.json): g__vdn__2" in (tmp_path / "out" / "table1.md").read_text()
+    assert report.out_of_order([{"episode": 10}, {"episode": None}]) == "a non-numeric episode null in row 2"
+
+
+@pytest.mark.parametrize("log", ["config.json", "summary.json"])
+def test_a_config_or_summary_that_is_not_a_json_object_skips_the_run_with_a_warning(tmp_path, log):
+    runs = tmp_path / "runs"
+    grid_run(runs, "g__vdn__1", "VDN", 1, [6.0] * 4, [1.0] * 4)
+    d = grid_run(runs, "g__vdn__2", "VDN", 2, [6.0] * 4, [3.0] * 4)
+    (d / log).write_text("[1, 2]\n")
+    proc = no_traceback(run_report(runs, tmp_path / "out", "--no-figures"))
+    assert proc.returncode == 0, proc.stderr
+    assert f"g__vdn__2/{log}: a JSON list, not an object; run skipped" in proc.stderr
+    assert [r["run_name"] for r in read_csv(tmp_path / "out" / "runs.csv")] == ["g__vdn__1"]
+    (runs / "g__vdn__1" / log).write_text("3\n")  # every run bad: the one-line error of "no complete runs"
+    proc = no_traceback(run_report(runs, tmp_path / "out", "--no-figures"))
+    assert proc.returncode == 2 and proc.stderr.splitlines()[-1].startswith("error: no complete runs")
+    assert f"g__vdn__1/{log}: a JSON number, not an object; run skipped" in proc.stderr
+
+
 def test_with_two_failures_a_rescue_needs_both_agents():
     def run(name, consumed, later=("blue@150",)):
         rows = [grid_row("eval", 90, "before", [6.0] * 4), grid_row("eval", 200, "after", [1.0] * 4)]

@@ -250,6 +250,55 @@ def test_slurm_lines_quote_shell_text_in_grid_values(fake):
     assert argv_of(fake, run.name)[-1] == "--resume"
 
 
+LINE_BREAKS = ["\n", "\r", "\r\n", "\v", "\f", "\x85", "\u2028", "\u2029"]
+
+
+@pytest.mark.parametrize("backend", ["local", "ray", "slurm"])
+@pytest.mark.parametrize("brk", LINE_BREAKS)
+def test_a_line_break_in_a_grid_value_or_passed_option_is_refused_when_planning(fake, backend, brk):
+    """Slurm's commands file is one run a line (line i = array index i): a line break would split a command and
+    make an array task run the text after it. Every backend refuses it before writing or running anything."""
+    evil = f"vdn{brk}touch pwned"
+    cases = [
+        ({"grid": [f"relational-graph={evil}"]}, []),  # a grid value
+        ({"grid": [f"relational{brk}graph=vdn"]}, []),  # a grid option name
+        ({}, ["--total-episodes", evil]),  # an option passed after --
+        ({}, [f"--total-episodes={evil}"]),
+        ({"name_prefix": f"x{brk}y"}, []),
+        ({"slurm_partition": f"cpu{brk}touch pwned"}, []),  # an #SBATCH line
+    ]
+    for options, extra in cases:
+        args = args_for(fake, seeds=[1, 2], backend=backend, **options)
+        with pytest.raises(ValueError, match="contains a line break"):
+            runner.plan(args, extra)
+        with pytest.raises(ValueError, match="contains a line break"):
+            runner.main(args, extra)
+    assert sorted(p.name for p in fake.iterdir()) == ["fake.py", "idqn.py", "iqf_mqf_ca.py", "maddpg.py", "vdn_ca.py"]
+
+
+def test_a_slurm_commands_file_holds_one_line_per_run(fake):
+    """Tabs and other shell text stay inside their quoted argument: the file has one line per array index."""
+    args = args_for(fake, seeds=[1, 2], backend="slurm", grid=["relational-graph=a\tb; echo x,c"])
+    assert runner.main(args, ["--log-every", "1\t2"]) == 0
+    [commands] = (fake / "slurm").glob("commands-*.txt")
+    text = commands.read_text()
+    assert text.count("\n") == len(text.splitlines()) == 4
+
+
+@pytest.mark.parametrize("value", ["../x", "..", "a/../../b", "..\\..\\x", "/abs", "."])
+def test_run_names_from_grid_values_stay_inside_runs(fake, value):
+    jobs = runner.plan(args_for(fake, grid=[f"relational-graph={value},vdn"]), [])
+    for job in jobs:
+        assert "/" not in job.name and "\\" not in job.name and job.name not in (".", "..")
+        assert (fake / "runs" / job.name).resolve().parent == (fake / "runs").resolve()
+
+
+@pytest.mark.parametrize("prefix", ["../x", "a/b", "..\\x"])
+def test_a_name_prefix_that_leaves_runs_is_refused(fake, prefix):
+    with pytest.raises(ValueError, match="run name"):
+        runner.plan(args_for(fake, name_prefix=prefix), [])
+
+
 def test_a_bare_script_name_resolves_in_the_repository(tmp_path):
     jobs = runner.plan(runner.Args(script="vdn_ca.py", workdir=str(tmp_path)), [])
     assert jobs[0].cmd[1] == str(ROOT / "vdn_ca.py")
@@ -278,6 +327,9 @@ def test_ray_backend_on_a_local_ray(fake):
         (["--script", "{fake}", "--", "--run-name", "x"], "--run-name after -- is set by the runner"),
         (["--script", "{fake}", "--grid", "a=x/y,x_y"], "two runs would share the run name"),
         (["--script", "{fake}", "--workers", "0"], "--workers must be >= 1"),
+        (["--script", "{fake}", "--grid", "relational-graph=vdn\ntouch pwned"], "contains a line break"),
+        (["--script", "{fake}", "--", "--total-episodes", "5\rtouch pwned"], "contains a line break"),
+        (["--script", "{fake}", "--name-prefix", "../out"], "run name"),
     ],
 )
 def test_bad_input_is_a_one_line_error(fake, argv, message):

@@ -19,14 +19,15 @@ import torch
 import tyro
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from iqf_mqf_ca import Args as QFArgs
-from iqf_mqf_ca import Basis, StackedQFunctionals, greedy_actions, load_checkpoint, max_q  # noqa: E402
+import iqf_mqf_ca  # noqa: E402
+from iqf_mqf_ca import Args as QFArgs  # noqa: E402
+from iqf_mqf_ca import Basis, StackedQFunctionals, greedy_actions, max_q  # noqa: E402
 
 
 @dataclass
 class Args:
     checkpoint: tyro.conf.Positional[str]
-    """an iqf_mqf_ca.py checkpoint.pt"""
+    """an iqf_mqf_ca.py checkpoint.pt or malfunction.pt (a model.pt holds no replay memory)"""
     last: int = 2000
     """use this many of the latest transitions in the replay memory"""
     n_action_samples: int = 1000
@@ -35,29 +36,64 @@ class Args:
     """seed of the action samples"""
 
 
+def load(path: str) -> tuple[dict, QFArgs]:
+    """An iqf_mqf_ca.py checkpoint.pt or malfunction.pt (weights only: never runs code) and its run's options;
+    ValueError if it is anything else or lacks a part this tool reads."""
+    if not os.path.isfile(path):
+        raise ValueError(f"no checkpoint at {path}")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise ValueError(f"cannot read {path} as a weights-only checkpoint ({type(e).__name__})") from None
+    found = (ckpt.get("script"), ckpt.get("format")) if isinstance(ckpt, dict) else (None, None)
+    wanted = (iqf_mqf_ca.SCRIPT, iqf_mqf_ca.CHECKPOINT_FORMAT)
+    if found != wanted:
+        raise ValueError(
+            f"{path} is not a {wanted[0]} checkpoint of format {wanted[1]} (it says {found[0]}, {found[1]})"
+        )
+    if not isinstance(ckpt.get("memory"), dict):
+        need = "needs a checkpoint.pt or malfunction.pt of the run (--keep-checkpoint keeps the last one)"
+        raise ValueError(f"{path} holds no replay memory (a model.pt?): inspect_q {need}")
+    missing = [f"memory.{k}" for k in ("obs", "actions", "rewards", "pos") if k not in ckpt["memory"]]
+    missing += [
+        f"nets.{k}" for k in ("qf", "target") if not isinstance(ckpt.get("nets"), dict) or k not in ckpt["nets"]
+    ]
+    missing += [k for k in ("args", "loop") if not isinstance(ckpt.get(k), dict)]
+    if missing or "episode" not in ckpt.get("loop", {}):
+        raise ValueError(
+            f"{path} lacks {', '.join(missing or ['loop.episode'])}: not a whole {iqf_mqf_ca.SCRIPT} checkpoint"
+        )
+    try:
+        return ckpt, QFArgs(**ckpt["args"])
+    except TypeError as e:
+        raise ValueError(f"{path}: its args are not {iqf_mqf_ca.SCRIPT}'s options ({e})") from None
+
+
 @torch.no_grad()
 def inspect(args: Args) -> dict:
     if args.last < 1 or args.n_action_samples < 1:
         raise ValueError("--last and --n-action-samples must be >= 1")
-    ckpt, _ = load_checkpoint(args.checkpoint, QFArgs(), set(), set())  # weights only, iqf_mqf_ca.py's format
-    if "qf" not in ckpt.get("nets", {}):
-        raise ValueError(f"{args.checkpoint} is not an iqf_mqf_ca.py checkpoint (no Q-Functionals in it)")
-    run, memory = ckpt["args"], ckpt["memory"]
+    ckpt, run = load(args.checkpoint)
+    memory = ckpt["memory"]
     n_agents, size, obs_dim = memory["obs"].shape
     act_dim = memory["actions"].shape[-1]
     idx = torch.as_tensor((memory["pos"] - 1 - np.arange(min(args.last, size))) % size)  # newest first: a ring
     obs, actions = memory["obs"][:, idx], memory["actions"][:, idx]
-    basis = Basis(run["basis"], act_dim, run["rank"])
+    basis = Basis(run.basis, act_dim, run.rank)
     nets = {}
     for k in ("qf", "target"):
-        nets[k] = StackedQFunctionals(n_agents, obs_dim, basis.n_features, run["hidden_size"])
-        nets[k].load_state_dict(ckpt["nets"][k])
+        nets[k] = StackedQFunctionals(n_agents, obs_dim, basis.n_features, run.hidden_size)
+        try:
+            nets[k].load_state_dict(ckpt["nets"][k])
+        except RuntimeError as e:  # missing or misshapen tensors
+            message = " ".join(str(e).split())[:300]
+            raise ValueError(f"{args.checkpoint}: the saved {k} network does not fit its options: {message}") from None
     samples = torch.empty(args.n_action_samples, act_dim).uniform_(
         -1, 1, generator=torch.Generator().manual_seed(args.seed)
     )
     coeffs = nets["qf"](obs)
     reward = float(memory["rewards"][idx].mean())
-    gamma, horizon = run["gamma"], run["max_episode_steps"]
+    gamma, horizon = run.gamma, run.max_episode_steps
     return {
         "episode": ckpt["loop"]["episode"],
         "n_transitions": len(idx),

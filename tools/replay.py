@@ -24,6 +24,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering for the Ant
 import envs  # noqa: E402
 
 SCRIPTS = ("idqn.py", "vdn_ca.py", "iqf_mqf_ca.py", "maddpg.py")
+NETS = {"idqn": "q_network", "vdn_ca": "q_network", "iqf_mqf_ca": "qf", "maddpg": "actor"}  # the network played
 
 
 def load(path: str):
@@ -38,7 +39,25 @@ def load(path: str):
     module = importlib.import_module(script[: -len(".py")])
     if saved.get("format") != module.CHECKPOINT_FORMAT:
         raise ValueError(f"{path} has format {saved.get('format')}; {script} writes {module.CHECKPOINT_FORMAT}")
+    if not isinstance(saved.get("args"), dict):
+        raise ValueError(f"{path} holds no args (the run's options): not a model.pt or checkpoint of {script}")
+    try:
+        module.Args(**saved["args"])
+    except TypeError as e:
+        raise ValueError(f"{path}: its args are not {script}'s options ({e})") from None
+    net = NETS[module.__name__]
+    if not isinstance(saved.get("nets"), dict) or not isinstance(saved["nets"].get(net), dict):
+        raise ValueError(f"{path} holds no {net} network (nets.{net}): not a model.pt or checkpoint of {script}")
+    if not isinstance(saved.get("loop", {}), dict):
+        raise ValueError(f"{path}: its loop state is a {type(saved['loop']).__name__}, not a dict")
     return module, saved
+
+
+def load_weights(network: torch.nn.Module, state: dict, name: str) -> None:
+    try:
+        network.load_state_dict(state)
+    except RuntimeError as e:  # missing or misshapen tensors
+        raise ValueError(f"the saved {name} does not fit the run's network: {' '.join(str(e).split())[:300]}") from None
 
 
 def policy(module, saved: dict, env, seed: int):
@@ -46,12 +65,12 @@ def policy(module, saved: dict, env, seed: int):
     args, nets = module.Args(**saved["args"]), saved["nets"]
     if module.__name__ in ("idqn", "vdn_ca"):
         q_network = module.BatchedQNetwork(env.n_agents, env.obs_dim, len(envs.ACTION_NAMES), args.hidden_size)
-        q_network.load_state_dict(nets["q_network"])
+        load_weights(q_network, nets["q_network"], "q_network")
         return lambda obs: module.greedy_actions(q_network, obs, torch.device("cpu"))
     if module.__name__ == "iqf_mqf_ca":
         basis = module.Basis(args.basis, env.act_dim, args.rank)
         qf = module.StackedQFunctionals(env.n_agents, env.obs_dim, basis.n_features, args.hidden_size)
-        qf.load_state_dict(nets["qf"])
+        load_weights(qf, nets["qf"], "qf")
         generator = torch.Generator().manual_seed(seed)  # the action samples of the greedy choice
 
         @torch.no_grad()
@@ -62,7 +81,7 @@ def policy(module, saved: dict, env, seed: int):
         return act
     actor_sizes = [env.obs_dim] + [args.hidden_size] * 3 + [env.act_dim]
     actor = module.StackedMLP(env.n_agents, actor_sizes, torch.tanh, torch.tanh)
-    actor.load_state_dict(nets["actor"])
+    load_weights(actor, nets["actor"], "actor")
     return lambda obs: actor(torch.as_tensor(obs).unsqueeze(1)).squeeze(1).detach().numpy()
 
 
@@ -85,18 +104,37 @@ def main() -> None:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
-    args = module.Args(**saved["args"])
-    malfunction = not cli.healthy and saved.get("malfunction", saved.get("loop", {}).get("malfunction", False))
+    try:
+        play(cli, module, saved)
+    except ValueError as e:
+        print(f"error: {cli.path}: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
+def play(cli: argparse.Namespace, module, saved: dict) -> None:
+    """Play (and film) the saved policy; ValueError where the saved weights do not fit the run's networks."""
+    args, loop = module.Args(**saved["args"]), saved.get("loop", {})
+    # model.pt says whether the run had failed by its end; a checkpoint's loop state says it by its phase
+    malfunction = not cli.healthy and saved.get("malfunction", loop.get("phase", "before") != "before")
     malfunction = malfunction and "joint_angles" not in saved  # malfunction.pt: the moment before the failure
+    episode = saved.get("episode", loop.get("episode", 0))
     frames = [] if cli.out else None
+
+    def failed(agents) -> list:
+        """The agents failed by the saved episode (a checkpoint lists them; a model.pt's run had all failed)."""
+        if not malfunction:
+            return []
+        if "failed" in loop:
+            return list(loop["failed"])
+        schedule = envs.malfunction_schedule(
+            args.malfunction_agent, args.malfunction_episode, args.later_malfunctions, agents, args.total_episodes
+        )
+        return [agent for at, agent in schedule if agent and at <= episode]
+
     if module.__name__ in ("idqn", "vdn_ca"):
         env = envs.make_gridworld(layout=args.layout, max_steps=args.max_steps, push_reward=args.push_reward,
                                   render_mode="rgb_array")  # fmt: skip
-        episode = saved.get("episode", saved.get("loop", {}).get("episode", 0))
-        schedule = envs.malfunction_schedule(args.malfunction_agent, args.malfunction_episode, args.later_malfunctions,
-                                             env.possible_agents, args.total_episodes)  # fmt: skip
-        failed = [agent for at, agent in schedule if agent and at <= episode] if malfunction else []
-        env.set_malfunction(failed, args.malfunction_mode)
+        env.set_malfunction(failed(env.possible_agents), args.malfunction_mode)
         returns, length, consumed = envs.greedy_episode(env, policy(module, saved, env, cli.seed), frames)
         per_agent = ", ".join(f"{a} {r:+.0f}" for a, r in zip(env.possible_agents, returns, strict=True))
         print(f"{saved.get('method', module.__name__)}, malfunction: {malfunction}; {length} steps: {per_agent}; "
@@ -104,8 +142,9 @@ def main() -> None:
     else:
         env = envs.make_ant(scenario=args.scenario, agent_conf=args.agent_conf, agent_obsk=args.agent_obsk,
                             max_episode_steps=args.max_episode_steps, render_mode="rgb_array")  # fmt: skip
-        if malfunction:
-            env.set_malfunction(args.malfunction_agent, args.malfunction_mode, lock_angles=saved.get("lock_angles"))
+        if malfunction:  # the failed legs as the run left them: a locked one where it was held
+            lock_angles = saved.get("lock_angles", loop.get("lock_angles"))
+            env.set_malfunction(failed(env.agents), args.malfunction_mode, lock_angles, args.malfunction_strength)
         result = envs.evaluate_team(env, policy(module, saved, env, cli.seed), cli.episodes, cli.seed, 1)
         if cli.out:  # the first of those episodes again, filmed
             envs.evaluate_team(env, policy(module, saved, env, cli.seed), 1, cli.seed, 1, frames)

@@ -23,6 +23,7 @@ working directory is on a file system every node shares.
 from __future__ import annotations
 
 import itertools
+import re
 import shlex
 import signal
 import subprocess
@@ -108,6 +109,9 @@ PROTOCOLS = {
     },
 }
 RESERVED = ("--seed", "--run-name", "--resume")
+# Every character str.splitlines() breaks a line at. The slurm backend writes one command a line (line i = array
+# index i), so a line break inside an option would split its command and make an array task run the text after it.
+LINE_BREAKS = frozenset("\n\r\v\f\x1c\x1d\x1e\x85\u2028\u2029")
 INTERRUPTED = 130  # exit code after Ctrl-C or SIGTERM, as a shell reports it
 
 
@@ -135,6 +139,16 @@ def parse_grid(entries: list[str]) -> list[list[tuple[str, str]]]:
     return [list(combo) for combo in itertools.product(*axes)]
 
 
+def refuse_line_breaks(args: Args, extra: list[str]) -> None:
+    """ValueError if a runner option or an option passed after -- holds a line break (for every backend)."""
+    given = [(f"--{k.replace('_', '-')}", v) for k, v in vars(args).items()]
+    given += [("an option after --", v) for v in extra]
+    for what, value in given:
+        for v in value if isinstance(value, list) else [value]:
+            if isinstance(v, str) and LINE_BREAKS.intersection(v):
+                raise ValueError(f"{what} contains a line break: {v!r}; give each value on one line")
+
+
 def run_state(run_dir: Path) -> str:
     """complete: summary.json written last; resume: a checkpoint but no summary; fresh: neither."""
     if (run_dir / "summary.json").exists():
@@ -148,6 +162,7 @@ def plan(args: Args, extra: list[str]) -> list[Job]:
         raise ValueError("give exactly one of --script and --protocol")
     if args.workers < 1:
         raise ValueError(f"--workers must be >= 1, got {args.workers}")
+    refuse_line_breaks(args, extra)
     for opt in extra:
         if opt.split("=")[0] in RESERVED:
             raise ValueError(f"{opt.split('=')[0]} after -- is set by the runner; remove it")
@@ -173,8 +188,12 @@ def plan(args: Args, extra: list[str]) -> list[Job]:
     jobs, names = [], set()
 
     def run_name(label: str, combo, seed: int) -> str:
-        tag = "-".join([label] + [v.replace("/", "_").replace(" ", "_") for _, v in combo])
-        return "__".join(p for p in (prefix, tag, str(seed)) if p)
+        """<prefix>__<label>-<grid values>__<seed>: one folder inside runs/ (a value's / \\ and spaces become _)."""
+        tag = "-".join([label] + [re.sub(r"[/\\\s]", "_", v) for _, v in combo])
+        name = "__".join(p for p in (prefix, tag, str(seed)) if p)
+        if re.search(r"[/\\\0]", name) or name in (".", ".."):
+            raise ValueError(f"run name {name!r} is not one folder in runs/: no / or \\ in --name-prefix or the script")
+        return name
 
     for (label, script, opts), combo, seed in itertools.product(methods, parse_grid(args.grid), seeds):
         grid_opts = [x for key, value in combo for x in (f"--{key}", value)]
