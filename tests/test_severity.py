@@ -1,0 +1,70 @@
+"""tools/severity.py: failures of a trained team tested without retraining, paired with the healthy episodes."""
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tools"))
+import severity  # noqa: E402
+
+ENV = os.environ | {"MUJOCO_GL": "egl"}
+TINY = ["--total-episodes", "4", "--malfunction-episode", "2", "--eval-every", "2", "--eval-episodes", "1"]
+TINY += ["--test-episodes", "1", "--max-episode-steps", "20", "--learning-starts", "30", "--batch-size", "16"]
+TINY += ["--buffer-size", "500", "--checkpoint-every", "0", "--malfunction-checkpoint"]
+
+
+@pytest.fixture(scope="module")
+def team(tmp_path_factory):
+    """A tiny MQF team's malfunction.pt (the state right before the leg fails)."""
+    cwd = tmp_path_factory.mktemp("severity")
+    cmd = [sys.executable, str(ROOT / "iqf_mqf_ca.py"), "--algo", "mqf", "--n-action-samples", "32", *TINY]
+    subprocess.run([*cmd, "--run-name", "m"], cwd=cwd, env=ENV, check=True, capture_output=True)
+    return cwd / "runs" / "m" / "malfunction.pt"
+
+
+def test_a_failure_that_changes_nothing_loses_nothing_and_the_episodes_are_paired(team):
+    """The healthy and the failed episodes share their seeds and action samples: a weak leg of factor 1 plays
+    the healthy episodes exactly, a zeroed leg does not."""
+    policy, args, env, _ = severity.load_team(str(team))
+    healthy = severity.play(env, policy, args.seed, 3)
+    assert severity.play(env, policy, args.seed, 3) == healthy
+    env.set_malfunction(["agent_1"], "weak", None, 1.0)
+    assert severity.play(env, policy, args.seed, 3) == healthy
+    env.set_malfunction(["agent_1"], "zero")
+    zeroed = severity.play(env, policy, args.seed, 3)
+    assert zeroed["distance"] != healthy["distance"] and len(zeroed["team_return"]) == 3
+
+
+def test_the_map_covers_every_mode_leg_and_pair_and_pools_over_teams(team, tmp_path):
+    out = tmp_path / "sev"
+    cmd = [sys.executable, str(ROOT / "tools" / "severity.py"), str(team), str(team), "--episodes", "2"]
+    proc = subprocess.run([*cmd, "--out-dir", str(out)], env=ENV, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    rows = list(csv.DictReader(open(out / "severity.csv")))
+    per_team = 6 * 4 + 2 * 6  # six failures on each of four legs; zero and lock on each of the six pairs
+    assert len(rows) == 2 * per_team
+    assert {r["failure"] for r in rows} == {"zero", "lock", "reversed", "weak 0.25", "noisy 0.5", "noisy 1"}
+    raw = [json.loads(line) for line in open(out / "severity.jsonl")]
+    assert len(raw) == 2 * per_team and all(len(r["distance"]) == 2 for r in raw)
+    first = rows[0]
+    lost = float(first["distance_healthy"]) - float(first["distance_failed"])
+    assert abs(lost - float(first["distance_lost"])) < 1e-9  # lost = healthy - failed
+    table = (out / "severity.md").read_text()
+    assert "± 0.00" in table  # the same team twice: the CI over teams is zero
+    assert (out / "fig_severity.png").stat().st_size > 0
+
+
+def test_a_file_that_is_not_a_malfunction_pt_is_a_one_line_error(tmp_path):
+    bad = tmp_path / "x.pt"
+    bad.write_text("not a checkpoint")
+    out = tmp_path / "sev"
+    cmd = [sys.executable, str(ROOT / "tools" / "severity.py"), str(bad), "--out-dir", str(out)]
+    proc = subprocess.run(cmd, env=ENV, capture_output=True, text=True)
+    assert proc.returncode == 2 and proc.stderr.startswith("error: ") and proc.stderr.count("\n") == 1
+    assert not out.exists()  # nothing written

@@ -1,0 +1,254 @@
+"""Severity map: how much each leg failure costs a trained Ant team, with no retraining.
+
+For every trained team (a malfunction.pt of iqf_mqf_ca.py or maddpg.py: the state right before the leg
+fails) and every failure (mode x leg, and two legs at once), greedy test episodes with the failure, beside
+the same episodes healthy (the same episode seeds and action samples, so the two are paired):
+
+    python tools/severity.py runs/ant__mqf__4/malfunction.pt runs/ant__mqf__5/malfunction.pt \
+        --episodes 200 --out-dir results/severity
+
+Per team and failure: the distance from the origin at the episode's end, the team return, its control-cost
+part (the failed legs' torques leave the control cost, so a failure can raise the return while the ant walks
+less), and the share of episodes that end upside down. "Lost" is healthy minus failed, paired by episode,
+with a Student-t 95% CI over the episodes: it describes that team only. The pooled rows give the mean over
+teams with a t CI over the teams (seeds), and each team's value. A locked leg is held at the angles it had
+at the branch point (the malfunction.pt's joint angles), as a branch of that team would hold it.
+Writes severity.md, severity.csv, severity.jsonl (per-episode values) and fig_severity.png.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import itertools
+import json
+import os
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import tyro
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from report_stats import mean_ci, wilson  # noqa: E402
+
+import envs  # noqa: E402
+import iqf_mqf_ca  # noqa: E402
+import maddpg  # noqa: E402
+
+FAILURES = [("zero", None), ("lock", None), ("reversed", None), ("weak", 0.25), ("noisy", 0.5), ("noisy", 1.0)]
+
+
+@dataclass
+class Args:
+    checkpoints: tyro.conf.Positional[list[str]]
+    """malfunction.pt files of trained teams (iqf_mqf_ca.py or maddpg.py, --malfunction-checkpoint)"""
+    episodes: int = 200
+    """greedy test episodes per team and failure (the healthy ones are the same episodes)"""
+    pair_modes: list[str] = field(default_factory=lambda: ["zero", "lock"])
+    """modes tried on every pair of legs at once"""
+    out_dir: str = "results/severity"
+    """folder for severity.md/.csv/.jsonl and fig_severity.png"""
+
+
+def load_team(path: str):
+    """The greedy policy of a malfunction.pt (weights only), its options, its env and its joint angles."""
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise ValueError(f"cannot read {path} as a weights-only checkpoint ({type(e).__name__})") from None
+    if not isinstance(ckpt, dict) or not {"args", "nets", "joint_angles"} <= set(ckpt):
+        raise ValueError(f"{path} is not a malfunction.pt (it needs args, nets and joint_angles)")
+    script = ckpt.get("script")
+    module = {"iqf_mqf_ca.py": iqf_mqf_ca, "maddpg.py": maddpg}.get(script)
+    if module is None:
+        raise ValueError(f"{path} is from {script}, not iqf_mqf_ca.py or maddpg.py")
+    fields = {f.name for f in dataclasses.fields(module.Args)}
+    args = module.Args(**{k: v for k, v in ckpt["args"].items() if k in fields})
+    env = module.make_env(args)
+    if module is iqf_mqf_ca:
+        basis = iqf_mqf_ca.Basis(args.basis, env.act_dim, args.rank)
+        qf = iqf_mqf_ca.StackedQFunctionals(env.n_agents, env.obs_dim, basis.n_features, args.hidden_size)
+        qf.load_state_dict(ckpt["nets"]["qf"])
+
+        def policy(obs, generator):
+            return iqf_mqf_ca.act(qf, basis, obs, args.n_action_samples, generator)
+    else:
+        sizes = [env.obs_dim] + [args.hidden_size] * 3 + [env.act_dim]
+        actor = maddpg.StackedMLP(env.n_agents, sizes, torch.tanh, torch.tanh)
+        actor.load_state_dict(ckpt["nets"]["actor"])
+
+        def policy(obs, generator):
+            return maddpg.act(actor, obs)
+
+    return policy, args, env, ckpt["joint_angles"]
+
+
+def play(env, policy, seed: int, episodes: int) -> dict:
+    """Greedy episodes on the test stream's seeds (stream 2, as the scripts' tests): per-episode values."""
+    out = {"distance": [], "team_return": [], "ctrl": [], "upside_down": []}
+    generator = torch.Generator().manual_seed(envs.episode_seed(seed, 2, 0))  # the same samples every failure
+    for k in range(episodes):
+        obs, _ = env.reset(seed=envs.episode_seed(seed, 2, k))
+        ep_return, ctrl, done = 0.0, 0.0, False
+        while not done:
+            obs, reward, terminated, truncated, info = env.step(policy(obs, generator))
+            ep_return, ctrl, done = ep_return + reward, ctrl + info["reward_ctrl"], terminated or truncated
+        out["distance"].append(float(info["distance_from_origin"]))
+        out["team_return"].append(float(ep_return))
+        out["ctrl"].append(float(ctrl))
+        out["upside_down"].append(bool(info["upside_down"]))
+    return out
+
+
+def failures(agents: list[str], pair_modes: list[str]) -> list[tuple[str, float | None, tuple[str, ...]]]:
+    single = [(mode, strength, (agent,)) for (mode, strength), agent in itertools.product(FAILURES, agents)]
+    pairs = [(mode, None, pair) for mode in pair_modes for pair in itertools.combinations(agents, 2)]
+    return single + pairs
+
+
+def name(mode: str, strength: float | None) -> str:
+    return mode if strength is None else f"{mode} {strength:g}"
+
+
+def measure(path: str, episodes: int, pair_modes: list[str], raw) -> list[dict]:
+    """One row per failure of the team at path: means, paired losses with CIs, the upside-down share."""
+    policy, args, env, joint_angles = load_team(path)
+    agents = list(env.agents)
+    env.set_malfunction(None)
+    healthy = play(env, policy, args.seed, episodes)
+    rows = []
+    for mode, strength, legs in failures(agents, pair_modes):
+        angles = np.concatenate([joint_angles[a] for a in legs]) if mode == "lock" else None
+        env.set_malfunction(list(legs), mode, angles, strength)
+        failed = play(env, policy, args.seed, episodes)
+        env.set_malfunction(None)
+        raw.write(json.dumps({"team": path, "seed": args.seed, "mode": name(mode, strength), "legs": legs} | failed))
+        raw.write("\n")
+        row = {"team": path, "seed": args.seed, "failure": name(mode, strength), "legs": "+".join(legs)}
+        row["n"] = episodes
+        for key in ("distance", "team_return", "ctrl"):
+            lost = np.array(healthy[key]) - np.array(failed[key])
+            mean, half, _ = mean_ci(lost)
+            row |= {f"{key}_healthy": float(np.mean(healthy[key])), f"{key}_failed": float(np.mean(failed[key]))}
+            row |= {f"{key}_lost": float(mean), f"{key}_lost_half": float(half)}
+        k = int(sum(failed["upside_down"]))
+        row |= {"upside_down": k / episodes, "upside_down_ci": wilson(k, episodes)}
+        row["upside_down_healthy"] = float(np.mean(healthy["upside_down"]))
+        rows.append(row)
+        print(f"{path} seed {args.seed} {row['failure']} {row['legs']}: {row['distance_lost']:+.2f} m lost", flush=True)
+    return rows
+
+
+def pooled(rows: list[dict]) -> list[dict]:
+    """Per failure and legs: the mean over teams (seeds) with a t CI over them, and each team's value."""
+    out = []
+    keys = sorted({(r["failure"], r["legs"]) for r in rows}, key=lambda k: [r["failure"] for r in rows].index(k[0]))
+    for failure, legs in keys:
+        group = [r for r in rows if (r["failure"], r["legs"]) == (failure, legs)]
+        row = {"failure": failure, "legs": legs, "teams": len(group), "seeds": [r["seed"] for r in group]}
+        for key in ("distance_lost", "team_return_lost", "ctrl_lost", "upside_down"):
+            values = [r[key] for r in group]
+            mean, half, _ = mean_ci(values)
+            row |= {key: float(mean), f"{key}_half": float(half), f"{key}_per_seed": values}
+        out.append(row)
+    return out
+
+
+def fmt(mean: float, half: float, digits: int = 2) -> str:
+    return f"{mean:.{digits}f}" if np.isnan(half) else f"{mean:.{digits}f} ± {half:.{digits}f}"
+
+
+def write(rows: list[dict], pool: list[dict], out: Path) -> None:
+    with open(out / "severity.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        header = [k for k in rows[0] if k != "upside_down_ci"] + ["upside_down_lo", "upside_down_hi"]
+        writer.writerow(header)
+        for r in rows:
+            writer.writerow([r[k] for k in header[:-2]] + list(r["upside_down_ci"]))
+    seeds = sorted({r["seed"] for r in rows})
+    lines = ["# Severity map: what each leg failure costs a trained team (no retraining)", ""]
+    episodes = rows[0]["n"]
+    lines += [
+        f"Teams (seeds): {', '.join(map(str, seeds))}; {episodes} greedy test episodes per team and failure, paired",
+        "with the same episodes healthy. Pooled: the mean over the teams ± a t 95% CI over them (per-seed values in",
+        "brackets). Lost = healthy − failed; the control-cost part is the change of the (negative) control reward.",
+        "",
+    ]
+    lines += ["| failure | legs | distance lost (m) | return lost | of which control cost | upside down |"]
+    lines += ["|---|---|---|---|---|---|"]
+    for r in sorted(pool, key=lambda r: -r["distance_lost"]):
+        per_seed = ", ".join(f"{v:.2f}" for v in r["distance_lost_per_seed"])
+        cells = [r["failure"], r["legs"], f"{fmt(r['distance_lost'], r['distance_lost_half'])} [{per_seed}]"]
+        cells += [
+            fmt(r["team_return_lost"], r["team_return_lost_half"], 1),
+            fmt(r["ctrl_lost"], r["ctrl_lost_half"], 1),
+        ]
+        cells += [fmt(r["upside_down"], r["upside_down_half"])]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", "Per team (t 95% CI over its episodes; upside down: Wilson 95%):", ""]
+    lines += ["| seed | failure | legs | distance healthy → failed (m) | lost | return lost | upside down |"]
+    lines += ["|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lo, hi = r["upside_down_ci"]
+        cells = [str(r["seed"]), r["failure"], r["legs"], f"{r['distance_healthy']:.2f} → {r['distance_failed']:.2f}"]
+        cells += [
+            fmt(r["distance_lost"], r["distance_lost_half"]),
+            fmt(r["team_return_lost"], r["team_return_lost_half"], 1),
+        ]
+        cells += [f"{r['upside_down']:.2f} [{lo:.2f}, {hi:.2f}]"]
+        lines.append("| " + " | ".join(cells) + " |")
+    (out / "severity.md").write_text("\n".join(lines) + "\n")
+
+
+def figure(pool: list[dict], out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pool = sorted(pool, key=lambda r: -r["distance_lost"])
+    fig, ax = plt.subplots(figsize=(10, max(4, 0.22 * len(pool))))
+    y = np.arange(len(pool))
+    ax.barh(y, [r["distance_lost"] for r in pool], color="#bbbbbb")
+    for i, r in enumerate(pool):
+        ax.plot(r["distance_lost_per_seed"], [i] * len(r["distance_lost_per_seed"]), "k.", ms=4)
+    ax.set_yticks(y, [f"{r['failure']} · {r['legs']}" for r in pool], fontsize=7)
+    ax.invert_yaxis()
+    ax.axvline(0, color="k", lw=0.8)
+    ax.set_xlabel("distance lost at the episode's end (m): healthy − failed; bar: mean over teams, dots: each team")
+    fig.tight_layout()
+    fig.savefig(out / "fig_severity.png", dpi=120)
+
+
+def main(args: Args) -> None:
+    if args.episodes < 2:
+        raise ValueError("--episodes must be >= 2")
+    for mode in args.pair_modes:
+        if mode not in envs.MALFUNCTION_MODES:
+            raise ValueError(f"--pair-modes: unknown mode {mode!r} (modes: {', '.join(envs.MALFUNCTION_MODES)})")
+    for path in args.checkpoints:  # every file is checked before anything is written
+        if not os.path.isfile(path):
+            raise ValueError(f"no file at {path}")
+        load_team(path)
+    out = Path(args.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    with open(out / "severity.jsonl", "w") as raw:
+        for path in args.checkpoints:
+            rows += measure(path, args.episodes, args.pair_modes, raw)
+    pool = pooled(rows)
+    write(rows, pool, out)
+    figure(pool, out)
+    print(f"wrote {out}/severity.md, severity.csv, severity.jsonl, fig_severity.png")
+
+
+if __name__ == "__main__":
+    try:
+        main(tyro.cli(Args))
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
