@@ -481,7 +481,8 @@ class Oracle:
         return {"named": list(self.named)}
 
     def load_state_dict(self, state: dict) -> None:
-        self.named = list(state["named"])
+        """A monitor's state; a detector's (a branch from a detector run's malfunction.pt) starts afresh."""
+        self.named = [] if "detector" in state else list(state["named"])
 
 
 class Alarms:

@@ -367,7 +367,10 @@ class Run:
         eta = (self.args.total_episodes - loop.episode) / max(rate, 1e-9)
         self.writer.add_scalar("charts/SPS", int(sps), loop.global_step)
         episodes = f"episode {loop.episode}/{self.args.total_episodes}"
-        print(f"{self.name}: {episodes} | {rate:.2f} episodes/s | {sps:.0f} steps/s | {text} | ETA {eta / 60:.1f} min")
+        print(
+            f"{self.name}: {episodes} | {rate:.2f} episodes/s | {sps:.0f} steps/s | {text} | ETA {eta / 60:.1f} min",
+            flush=True,
+        )
 
     def save(self, name: str, loop, rng: np.random.Generator, extra=None, **state) -> None:
         """Everything a resumed run needs: options, loop state, RNGs, every object's state (and extra)."""
