@@ -147,6 +147,9 @@ def provenance(script: str) -> dict:
     found = {d.name for d in importlib.metadata.distributions()}
     versions = {p: importlib.metadata.version(p) for p in PACKAGES if p in found}
     out = dict(git_commit=commit or None, git_dirty=bool(dirty) if commit else None, cpu=cpu or platform.processor())
+    # The code paths the numbers went through: MKL's branch and ATen's vector width (docs/run-folder.md)
+    numerics = {k: os.environ.get(k) for k in ("MKL_CBWR", "ATEN_CPU_CAPABILITY")}
+    out["numerics"] = numerics | {"cpu_capability": torch.backends.cpu.get_cpu_capability()}
     return out | dict(python=platform.python_version(), platform=platform.platform(), packages=versions)
 
 
@@ -385,15 +388,17 @@ class Run:
         content["loop"] = dataclasses.asdict(dataclasses.replace(loop, wall_time_s=self.wall_time(loop)))
         save_file(os.path.join(self.dir, name), self.script, self.format, content | (extra or {}))
 
-    def checkpoint(self, loop, rng: np.random.Generator, extra=None, **state) -> None:
+    def checkpoint(self, loop, rng: np.random.Generator, extra=None, exit_on_stop=True, **state) -> None:
         """At an episode's end: checkpoint.pt every --checkpoint-every episodes and after SIGTERM or Ctrl-C,
-        which then exit with 130 (rerun with --resume to continue)."""
+        which then exit with 130 (rerun with --resume to continue; gridworld_seeds.py exits once every seed
+        has saved)."""
         args, stopping = self.args, bool(STOP) and loop.episode < self.args.total_episodes
         due = args.checkpoint_every and loop.episode % args.checkpoint_every == 0 and loop.episode < args.total_episodes
         if stopping or due:
             self.save("checkpoint.pt", loop, rng, extra, **state)
         if stopping:
             print(f"stopped at episode {loop.episode}; checkpoint written; continue: --resume --run-name {self.name}")
+        if stopping and exit_on_stop:
             sys.exit(130)
 
     def finish(self, loop, method: str, env_id: str, model: dict) -> None:

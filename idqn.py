@@ -168,10 +168,11 @@ def td_target(rewards, next_q_max, dones, gamma: float):
 
 def td_loss(q_taken, targets, kind: str = "squared", delta: float = 1.0):
     """Sum over agents of each agent's mean squared (or Huber) TD error, so each network gets exactly its
-    own DQN gradient; q_taken, targets: (batch, n_agents)."""
+    own DQN gradient; q_taken, targets: (..., batch, n_agents), one loss per leading index (a scalar here, one
+    per seed in gridworld_seeds.py)."""
     if kind == "huber":
-        return nn.functional.huber_loss(q_taken, targets, reduction="none", delta=delta).mean(0).sum()
-    return ((q_taken - targets) ** 2).mean(0).sum()
+        return nn.functional.huber_loss(q_taken, targets, reduction="none", delta=delta).mean(-2).sum(-1)
+    return ((q_taken - targets) ** 2).mean(-2).sum(-1)
 
 
 if __name__ == "__main__":

@@ -179,11 +179,12 @@ def td_target(rewards, next_q_max, dones, gamma: float, graph, weight_q_values: 
 
 
 def td_loss(q_taken, targets, graph, weight_q_values: bool, kind: str = "squared", delta: float = 1.0):
-    """Mean squared (or Huber) TD error of the team value; q_taken: (batch, n_agents) holds Q_j(s, a_j)."""
+    """Mean squared (or Huber) TD error of the team value; q_taken: (..., batch, n_agents) holds Q_j(s, a_j),
+    one loss per leading index (a scalar here, one per seed in gridworld_seeds.py)."""
     q_tot = team_q(q_taken, graph, weight_q_values)
     if kind == "huber":
-        return nn.functional.huber_loss(q_tot, targets, delta=delta)
-    return ((q_tot - targets) ** 2).mean()
+        return nn.functional.huber_loss(q_tot, targets, reduction="none", delta=delta).mean(-1)
+    return ((q_tot - targets) ** 2).mean(-1)
 
 
 if __name__ == "__main__":

@@ -139,6 +139,23 @@ def test_a_finished_run_names_its_folder_records_provenance_and_drops_its_checkp
     assert prov["python"] == ".".join(map(str, sys.version_info[:3])) and prov["packages"]["torch"] == torch.__version__
     assert prov["git_commit"] is None or (len(prov["git_commit"]) == 40 and isinstance(prov["git_dirty"], bool))
     assert isinstance(prov["cpu"], str)  # the CPU model: another CPU rounds differently (docs/results.md)
+    assert prov["numerics"] == {"MKL_CBWR": None, "ATEN_CPU_CAPABILITY": None} | {
+        "cpu_capability": torch.backends.cpu.get_cpu_capability()
+    }
+
+
+def test_the_cpu_independent_numerics_mode_is_taken_and_recorded(tmp_path):
+    """MKL_CBWR=COMPATIBLE ATEN_CPU_CAPABILITY=default (docs/run-folder.md): torch runs its DEFAULT kernels and
+    config.json says so."""
+    import json
+
+    env = {k: v for k, v in os.environ.items() if k not in ("MKL_CBWR", "ATEN_CPU_CAPABILITY")}
+    env |= {"MKL_CBWR": "COMPATIBLE", "ATEN_CPU_CAPABILITY": "default"}
+    command = [sys.executable, str(ROOT / "vdn_ca.py"), "--run-name", "same", *GRID_TINY]
+    proc = subprocess.run(command, cwd=tmp_path, capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    prov = json.loads((tmp_path / "runs" / "same" / "config.json").read_text())["provenance"]
+    assert prov["numerics"] == {"MKL_CBWR": "COMPATIBLE", "ATEN_CPU_CAPABILITY": "default", "cpu_capability": "DEFAULT"}
 
 
 @pytest.mark.parametrize("script", SCRIPTS)

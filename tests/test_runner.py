@@ -41,10 +41,26 @@ with open(os.path.join(d, "summary.json"), "w") as f:
 """
 
 
+# A stand-in gridworld_seeds.py: every seed's run folder complete.
+FAKE_SEEDS = """
+import json, os, sys
+argv = sys.argv[1:]
+name, at = argv[argv.index("--run-name") + 1], argv.index("--seeds") + 1
+seeds = argv[at : at + next((i for i, a in enumerate(argv[at:]) if a.startswith("--")), len(argv) - at)]
+print("batch", name, seeds)
+for seed in seeds:
+    d = os.path.join("runs", f"{name}__{seed}")
+    os.makedirs(d, exist_ok=True)
+    with open(os.path.join(d, "summary.json"), "w") as f:
+        json.dump({"argv": argv}, f)
+"""
+
+
 @pytest.fixture
 def fake(tmp_path):
     for name in ("fake.py", "idqn.py", "vdn_ca.py", "iqf_mqf_ca.py", "maddpg.py"):
         (tmp_path / name).write_text(FAKE)
+    (tmp_path / "gridworld_seeds.py").write_text(FAKE_SEEDS)
     return tmp_path
 
 
@@ -89,8 +105,31 @@ def test_a_bare_script_name_comes_from_scripts_dir(fake, monkeypatch, tmp_path):
     assert job.cmd[1] == str(tmp_path / "vdn_ca.py")  # no --scripts-dir: the file here
 
 
+def test_the_gridworld_protocol_runs_every_seed_of_a_method_in_one_process(fake, capsys):
+    args = runner.Args(protocol="gridworld", scripts_dir=str(fake), workdir=str(fake), seeds=[1, 2, 3])
+    jobs = runner.plan(args, ["--total-episodes", "20"])
+    assert [j.name for j in jobs] == ["gridworld__idqn", "gridworld__vdn", "gridworld__ca-vdn"]
+    expected = [str(fake / "gridworld_seeds.py"), "vdn_ca", "--relational-graph", "green_priority"]
+    expected += ["--total-episodes", "20", "--seeds", "1", "2", "3", "--run-name", "gridworld__ca-vdn", "--resume"]
+    assert jobs[2].cmd[1:] == expected
+    assert jobs[0].cmd[2] == "idqn" and all(j.state == "fresh" and j.log == f"runs/{j.name}.log" for j in jobs)
+    (fake / "runs" / "gridworld__vdn__2").mkdir(parents=True)
+    (fake / "runs" / "gridworld__vdn__2" / "checkpoint.pt").write_text("x")
+    assert [j.state for j in runner.plan(args, [])] == ["fresh", "resume", "fresh"]
+    assert runner.main(args, []) == 0
+    assert (fake / "runs" / "gridworld__vdn.log").read_text().count("batch gridworld__vdn") == 1
+    assert all(
+        (fake / "runs" / f"gridworld__{m}__{s}" / "summary.json").exists() for m in ("idqn", "vdn") for s in (1, 2, 3)
+    )
+    assert [j.state for j in runner.plan(args, [])] == ["complete"] * 3
+    capsys.readouterr()
+    assert runner.main(args, []) == 0 and "3 complete (skipped)" in capsys.readouterr().out
+
+
 def test_protocol_presets(fake):
-    jobs = runner.plan(runner.Args(protocol="gridworld", scripts_dir=str(fake), workdir=str(fake)), [])
+    jobs = runner.plan(
+        runner.Args(protocol="gridworld", scripts_dir=str(fake), workdir=str(fake), batch_seeds=False), []
+    )
     assert len(jobs) == 30 and all(j.state == "fresh" for j in jobs)
     ca = {j.name: j.cmd for j in jobs}["gridworld__ca-vdn__3"]
     assert ca[1] == str(fake / "vdn_ca.py") and ca[2:4] == ["--relational-graph", "green_priority"]
@@ -242,8 +281,8 @@ def test_slurm_lines_quote_shell_text_in_grid_values(fake):
     [run] = (fake / "runs").iterdir()
     argv = argv_of(fake, run.name)
     assert argv[argv.index("--relational-graph") + 1] == evil
-    assert sorted(p.name for p in fake.iterdir()) == sorted(["fake.py", "idqn.py", "iqf_mqf_ca.py", "maddpg.py",
-                                                             "vdn_ca.py", "runs", "slurm"])  # fmt: skip
+    scripts = ["fake.py", "gridworld_seeds.py", "idqn.py", "iqf_mqf_ca.py", "maddpg.py", "vdn_ca.py"]
+    assert sorted(p.name for p in fake.iterdir()) == sorted([*scripts, "runs", "slurm"])
     # requeued after preemption: the same line now resumes from the run's checkpoint
     (run / "checkpoint.pt").write_text("x")
     subprocess.run(["bash", str(script)], env=env, check=True, cwd="/", timeout=60)
@@ -273,7 +312,8 @@ def test_a_line_break_in_a_grid_value_or_passed_option_is_refused_when_planning(
             runner.plan(args, extra)
         with pytest.raises(ValueError, match="contains a line break"):
             runner.main(args, extra)
-    assert sorted(p.name for p in fake.iterdir()) == ["fake.py", "idqn.py", "iqf_mqf_ca.py", "maddpg.py", "vdn_ca.py"]
+    scripts = ["fake.py", "gridworld_seeds.py", "idqn.py", "iqf_mqf_ca.py", "maddpg.py", "vdn_ca.py"]
+    assert sorted(p.name for p in fake.iterdir()) == scripts
 
 
 def test_a_slurm_commands_file_holds_one_line_per_run(fake):

@@ -323,7 +323,7 @@ def test_a_branch_folder_shows_the_source_runs_scalars_up_to_the_malfunction(bra
 
 
 # --- 10. names assigned in a script's __main__ block and never used -----------------------------------------
-@pytest.mark.parametrize("script", SCRIPTS)
+@pytest.mark.parametrize("script", [*SCRIPTS, "gridworld_seeds.py"])
 def test_every_name_assigned_in_the_main_block_is_read(script):
     """Fault 10: vdn_ca.py assigned `malfunctioning` and never used it. Every name assigned in a script's
     `if __name__ == "__main__":` block (but `_`) is read somewhere in the module."""
@@ -337,7 +337,7 @@ def test_every_name_assigned_in_the_main_block_is_read(script):
 
 
 # --- 11. style gates of the issue's "done when" -------------------------------------------------------------
-@pytest.mark.parametrize("script", SCRIPTS)
+@pytest.mark.parametrize("script", [*SCRIPTS, "gridworld_seeds.py"])
 def test_a_script_has_no_fmt_skip_and_no_line_over_120_characters(script):
     """Fault 11: the scripts hid long lines behind `# fmt: skip`; none may remain, nor a line over 120 characters."""
     with open(os.path.join(ROOT, script)) as f:
@@ -346,7 +346,7 @@ def test_a_script_has_no_fmt_skip_and_no_line_over_120_characters(script):
     assert [n for n, line in enumerate(lines, 1) if len(line) > 120] == []
 
 
-@pytest.mark.parametrize("script", SCRIPTS)
+@pytest.mark.parametrize("script", [*SCRIPTS, "gridworld_seeds.py"])
 def test_a_script_is_at_most_400_lines(script):
     """Fault 11: each script reads top to bottom in at most 400 lines (the shell lives in experiment.py)."""
     with open(os.path.join(ROOT, script)) as f:

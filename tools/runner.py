@@ -2,7 +2,7 @@
 
     python tools/runner.py --script vdn_ca.py --seeds 1 2 3 --grid relational-graph=vdn,green_priority \\
         -- --total-episodes 20000
-    python tools/runner.py --protocol gridworld --workers 2     # IDQN, VDN, CA-VDN x seeds 1-10
+    python tools/runner.py --protocol gridworld --workers 2     # IDQN, VDN, CA-VDN x seeds 1-10 (a process each)
     python tools/runner.py --protocol ant --workers 2 -- --total-episodes 6000 --malfunction-episode 3000
     python tools/runner.py --protocol gridworld --dry-run       # print the commands, run nothing
     python tools/runner.py --protocol gridworld --backend slurm # write slurm/array-<time>.sbatch + commands
@@ -16,6 +16,8 @@ that file exists. Each run gets a deterministic --run-name
 runs/<run_name>/stdout.log (appended, so a resumed run keeps its earlier output). A run whose
 runs/<run_name>/summary.json exists is complete and skipped; one with a checkpoint.pt but no summary
 gets --resume. Running the same command again after an interruption therefore finishes the job.
+The gridworld protocol runs every seed of a method in one process (gridworld_seeds.py: the same logs,
+a job per method, its output in runs/<prefix>__<label>.log); --no-batch-seeds runs a process per seed.
 The ray and slurm backends dispatch the same commands to an existing engine; both assume the
 working directory is on a file system every node shares.
 """
@@ -81,6 +83,9 @@ class Args:
     """#SBATCH --mem per run"""
     slurm_max_parallel: int = 0
     """at most this many array tasks at once (the %N of --array); 0: no limit"""
+    batch_seeds: bool = True
+    """gridworld protocol: every seed of a method in one process (gridworld_seeds.py, the same logs); off: a
+    process per seed"""
 
 
 # label, script, options: the methods of each named protocol
@@ -122,6 +127,12 @@ class Job:
     state: str  # "fresh", "resume" or "complete"
     after: str | None = None  # the run whose malfunction.pt this one branches from
     wait_for: str | None = None  # that file, relative to the workdir: the run starts once it exists
+    batch: bool = False  # gridworld_seeds.py: every seed of a method, its runs <name>__<seed>; always --resume
+
+    @property
+    def log(self) -> str:
+        """Its stdout and stderr, relative to the workdir."""
+        return f"runs/{self.name}.log" if self.batch else f"runs/{self.name}/stdout.log"
 
 
 def parse_grid(entries: list[str]) -> list[list[tuple[str, str]]]:
@@ -208,12 +219,34 @@ def plan(args: Args, extra: list[str]) -> list[Job]:
         cmd = [args.python, str(Path(script).resolve()), *opts, *grid_opts, "--seed", str(seed)]
         cmd += ["--run-name", name, *extra] + ["--resume"] * (state == "resume")
         jobs.append(Job(name, cmd, state, after and run_name(after, combo, seed), wait_for))
+    if args.protocol == "gridworld" and args.batch_seeds:
+        return batch_jobs(jobs, seeds, Path(args.scripts_dir) / "gridworld_seeds.py")
     if args.protocol and PROTOCOLS[args.protocol].get("seed_major"):
         late, labels = PROTOCOLS[args.protocol]["late"], [m[0] for m in methods]
         order = {j.name: (late.index(m[0]) + 1 if m[0] in late else 0, s, labels.index(m[0])) for j, (m, _, s) in zip(
             jobs, itertools.product(methods, parse_grid(args.grid), seeds), strict=True)}  # fmt: skip
         jobs.sort(key=lambda j: order[j.name])
     return jobs
+
+
+def batch_jobs(jobs: list[Job], seeds: list[int], batched: Path) -> list[Job]:
+    """One gridworld_seeds.py job per method and grid point in place of its per-seed jobs: complete once every
+    seed is; always --resume, which continues the seeds with a checkpoint and starts those never started."""
+    if not batched.is_file():
+        raise ValueError(f"training script not found: {batched} (or run with --no-batch-seeds)")
+    grouped = []
+    for start in range(0, len(jobs), len(seeds)):
+        group = jobs[start : start + len(seeds)]  # one method and grid point, seed by seed
+        name = group[0].name.rsplit("__", 1)[0]
+        cmd = group[0].cmd
+        script, seed_at = Path(cmd[1]).stem, cmd.index("--seed")
+        options = cmd[2:seed_at] + cmd[seed_at + 4 :]  # without --seed k --run-name <name>__k
+        options = [o for o in options if o != "--resume"]
+        seed_args = ["--seeds", *map(str, seeds), "--run-name", name]
+        states = {j.state for j in group}
+        state = "complete" if states == {"complete"} else "resume" if states - {"fresh"} else "fresh"
+        grouped.append(Job(name, [cmd[0], str(batched), script, *options, *seed_args, "--resume"], state, batch=True))
+    return grouped
 
 
 _LOCK, _LIVE, _STOP = threading.Lock(), set(), threading.Event()  # the runs this process started
@@ -279,8 +312,7 @@ def dispatch_local(todo: list[Job], args: Args) -> dict[str, int]:
                     results[job.name] = 1
                     pending.remove(job)
                 elif state and len(running) < args.workers:
-                    log = str(cwd / "runs" / job.name / "stdout.log")
-                    running[pool.submit(run_one, job.cmd, str(cwd), log)] = job
+                    running[pool.submit(run_one, job.cmd, str(cwd), str(cwd / job.log))] = job
                     pending.remove(job)
             done, _ = wait(running, timeout=2, return_when=FIRST_COMPLETED)
             for f in done:
@@ -310,7 +342,7 @@ def dispatch_ray(todo: list[Job], args: Args) -> dict[str, int]:
     try:
         task = ray.remote(num_cpus=args.ray_cpus_per_run)(run_one)
         cwd = str(Path(args.workdir).resolve())
-        refs = {task.remote(j.cmd, cwd, str(Path(cwd) / "runs" / j.name / "stdout.log"), j.wait_for): j for j in todo}
+        refs = {task.remote(j.cmd, cwd, str(Path(cwd) / j.log), j.wait_for): j for j in todo}
         results, pending = {}, list(refs)
         try:
             while pending:
@@ -343,9 +375,12 @@ def write_slurm(todo: list[Job], args: Args) -> Path:
         # Every value is quoted; whether to --resume is decided when the task starts, so a requeued
         # (preempted) task continues from its checkpoint. A branch waits for its malfunction.pt.
         run_dir = shlex.quote(f"runs/{j.name}")
-        cmd = shlex.join([c for c in j.cmd if c != "--resume"])
-        line = f"mkdir -p {run_dir} && {cmd} $([ -f {run_dir}/checkpoint.pt ] && echo --resume)"
-        line += f" >> {run_dir}/stdout.log 2>&1"
+        if j.batch:  # gridworld_seeds.py --resume decides seed by seed
+            line = f"mkdir -p runs && {shlex.join(j.cmd)}"
+        else:
+            cmd = shlex.join([c for c in j.cmd if c != "--resume"])
+            line = f"mkdir -p {run_dir} && {cmd} $([ -f {run_dir}/checkpoint.pt ] && echo --resume)"
+        line += f" >> {shlex.quote(j.log)} 2>&1"
         wait = f"until [ -f {shlex.quote(j.wait_for)} ]; do sleep 60; done && " if j.wait_for else ""
         lines.append(wait + line)
     commands.write_text("\n".join(lines) + "\n")
@@ -383,7 +418,7 @@ def write_slurm(todo: list[Job], args: Args) -> Path:
 def report_done(job: Job, rc: int, args: Args) -> int:
     if _STOP.is_set():  # stopped on purpose: not a failure to report
         return rc
-    log = Path(args.workdir) / "runs" / job.name / "stdout.log"
+    log = Path(args.workdir) / job.log
     print(
         f"{'done' if rc == 0 else f'FAILED (exit {rc})'}: {job.name}" + (f"  [{log}: {last_line(log)}]" if rc else ""),
         flush=True,
