@@ -172,6 +172,22 @@ class Loop:
     lock_angles: list | None = None  # Ant: where locked legs are held (envs.py), to fail them again on resume
 
 
+def grid_row(loop, agents, returns, length, consumed, epsilon) -> dict:
+    """The grid-world's greedy row of eval.jsonl: the greedy episode's rewards per agent, its length and who
+    consumed a resource, beside the training returns since the previous row (their mean per agent)."""
+    summed = np.zeros(len(agents))
+    for episode_return in loop.window:  # in episode order, as a running sum would add them
+        summed = summed + episode_return
+    train = dict(zip(agents, (summed / len(loop.window)).tolist(), strict=True))
+    returns = dict(zip(agents, returns.tolist(), strict=True))
+    row = dict(episode=loop.episode, global_step=loop.global_step, phase=loop.phase)
+    row |= dict(team_return=float(np.sum(list(returns.values()))), returns=returns)
+    row |= dict(train_team_return=sum(train.values()), train_returns=train, team_return_std=0.0, n_episodes=1)
+    return row | dict(
+        episode_length=length, consumed=dict(zip(agents, consumed.tolist(), strict=True)), epsilon=epsilon
+    )
+
+
 def load_checkpoint(path: str, script: str, fmt: int, needs=("args", "loop", "rng", "memory")) -> dict:
     """A file of this script and format (weights-only: loading never runs code) holding the keys ``needs``."""
     if not os.path.isfile(path):

@@ -267,23 +267,12 @@ if __name__ == "__main__":
                     lambda o, net=s.q_network: module.greedy_actions(net, o, device),
                     seed=envs.episode_seed(seed, 1, loop.episode),
                 )
-                summed = np.zeros(n_agents)
-                for episode_return in loop.window:  # in episode order, as a running sum would add them
-                    summed = summed + episode_return
-                train = dict(zip(agents, (summed / len(loop.window)).tolist(), strict=True))
-                returns = dict(zip(agents, returns.tolist(), strict=True))
-                row = dict(episode=loop.episode, global_step=loop.global_step, phase=loop.phase)
-                row |= dict(team_return=float(np.sum(list(returns.values()))), returns=returns)
-                row |= dict(train_team_return=sum(train.values()), train_returns=train, team_return_std=0.0)
-                row |= dict(
-                    n_episodes=1, episode_length=length, consumed=dict(zip(agents, consumed.tolist(), strict=True))
-                )
-                row |= dict(epsilon=s.epsilon)
+                row = experiment.grid_row(loop, agents, returns, length, consumed, s.epsilon)
                 s.run.log_greedy(loop, [{"kind": kind} | row for kind in kinds])
                 scalars = {"charts/episodic_return": row["train_team_return"], "charts/epsilon": s.epsilon}
-                scalars |= {f"charts/episodic_return_{a}": r for a, r in train.items()}
+                scalars |= {f"charts/episodic_return_{a}": r for a, r in row["train_returns"].items()}
                 scalars |= {"losses/td_loss": loop.window_loss / len(loop.window)}
-                s.run.scalars(scalars | {f"eval/return_{a}": r for a, r in returns.items()}, loop.global_step)
+                s.run.scalars(scalars | {f"eval/return_{a}": r for a, r in row["returns"].items()}, loop.global_step)
                 loop.window, loop.window_loss, s.last_row = [], 0.0, row
 
             for at, agent in schedule:  # the world: an agent breaks down

@@ -261,22 +261,12 @@ if __name__ == "__main__":
                 lambda o: greedy_actions(q_network, o, device),
                 seed=envs.episode_seed(args.seed, 1, loop.episode),
             )
-            summed = np.zeros(n_agents)
-            for episode_return in loop.window:  # in episode order, as a running sum would add them
-                summed = summed + episode_return
-            train = dict(zip(agents, (summed / len(loop.window)).tolist(), strict=True))
-            returns = dict(zip(agents, returns.tolist(), strict=True))
-            row = dict(episode=loop.episode, global_step=loop.global_step, phase=loop.phase)
-            row |= dict(team_return=float(np.sum(list(returns.values()))), returns=returns)
-            row |= dict(train_team_return=sum(train.values()), train_returns=train, team_return_std=0.0, n_episodes=1)
-            row |= dict(
-                episode_length=length, consumed=dict(zip(agents, consumed.tolist(), strict=True)), epsilon=epsilon
-            )
+            row = experiment.grid_row(loop, agents, returns, length, consumed, epsilon)
             run.log_greedy(loop, [{"kind": kind} | row for kind in kinds])
             scalars = {"charts/episodic_return": row["train_team_return"], "charts/epsilon": epsilon}
-            scalars |= {f"charts/episodic_return_{a}": r for a, r in train.items()}
+            scalars |= {f"charts/episodic_return_{a}": r for a, r in row["train_returns"].items()}
             scalars |= {"losses/td_loss": loop.window_loss / len(loop.window)}
-            run.scalars(scalars | {f"eval/return_{a}": r for a, r in returns.items()}, loop.global_step)
+            run.scalars(scalars | {f"eval/return_{a}": r for a, r in row["returns"].items()}, loop.global_step)
             loop.window, loop.window_loss, last_row = [], 0.0, row
 
         for at, agent in schedule:  # the world: an agent breaks down
