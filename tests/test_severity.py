@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tools"))
@@ -31,6 +32,7 @@ def team(tmp_path_factory):
 def test_a_failure_that_changes_nothing_loses_nothing_and_the_episodes_are_paired(team):
     """The healthy and the failed episodes share their seeds and action samples: a weak leg of factor 1 plays
     the healthy episodes exactly, a zeroed leg does not."""
+    torch.set_num_threads(1)  # as severity.main does
     policy, args, env, _ = severity.load_team(str(team))
     healthy = severity.play(env, policy, args.seed, 3)
     assert severity.play(env, policy, args.seed, 3) == healthy

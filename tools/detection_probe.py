@@ -256,6 +256,7 @@ def probe_replay(saved: dict, failure_step: int | None, threshold: float, confir
 
 
 def main() -> None:
+    torch.set_num_threads(1)  # one small forward at a time: a second thread only waits
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("kind", choices=("policy", "replay"), help="what to probe (see the module docstring)")
     parser.add_argument("path", help="an iqf_mqf_ca.py malfunction.pt or checkpoint.pt")

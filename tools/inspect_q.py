@@ -107,6 +107,7 @@ def inspect(args: Args) -> dict:
 
 
 if __name__ == "__main__":
+    torch.set_num_threads(1)  # one small forward at a time: a second thread only waits
     args = tyro.cli(Args)
     try:
         r = inspect(args)

@@ -86,6 +86,7 @@ def policy(module, saved: dict, env, seed: int):
 
 
 def main() -> None:
+    torch.set_num_threads(1)  # one small forward at a time: a second thread only waits
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("path", help="model.pt, checkpoint.pt or malfunction.pt of a run")
     parser.add_argument("--out", help="write the first episode to this .gif or .mp4")

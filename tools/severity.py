@@ -225,6 +225,7 @@ def figure(pool: list[dict], out: Path) -> None:
 
 
 def main(args: Args) -> None:
+    torch.set_num_threads(1)  # one greedy action at a time: a second thread only waits (25x slower on a busy core)
     if args.episodes < 2:
         raise ValueError("--episodes must be >= 2")
     for mode in args.pair_modes:
