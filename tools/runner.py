@@ -430,7 +430,9 @@ def main(args: Args, extra: list[str]) -> int:
     jobs = plan(args, extra)
     todo = [j for j in jobs if j.state != "complete"]
     print(
-        f"{len(jobs)} runs: {len(jobs) - len(todo)} complete (skipped), {sum(j.state == 'resume' for j in jobs)} to resume, {sum(j.state == 'fresh' for j in jobs)} to start",
+        f"{len(jobs)} {'jobs (all seeds of a method each)' if any(j.batch for j in jobs) else 'runs'}: "
+        f"{len(jobs) - len(todo)} complete (skipped), {sum(j.state == 'resume' for j in jobs)} to resume, "
+        f"{sum(j.state == 'fresh' for j in jobs)} to start",
         flush=True,
     )
     if args.protocol == "ant" and not extra:
