@@ -1,0 +1,94 @@
+"""tools/study.py: the Ant study's per-seed metrics, pooled rows and paired tests, on synthetic logs with
+hand-computed numbers."""
+
+import csv
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tools"))
+import study  # noqa: E402
+
+GRAPH2 = "all|self,agent_1>agent_1:0,agent_1>agent_0:0.3333333333"
+
+
+def write_run(runs: Path, name: str, method: str, seed: int, after: list[float], graph="drop_malfunctioning"):
+    """Evals every 100 episodes: 5 before the failure at episode 500 at 10 m, then `after`."""
+    folder = runs / name
+    folder.mkdir(parents=True)
+    config = {"method": method, "seed": seed, "relational_graph": graph, "malfunction_episode": 500}
+    config |= {"malfunction_agent": "agent_2", "malfunction_mode": "lock", "malfunction_strength": None}
+    (folder / "config.json").write_text(json.dumps(config | {"env_id": "Ant-4x2"}))
+    distances = [10.0] * 5 + after
+    rows = [{"kind": "eval", "episode": 100 * (k + 1), "origin_distance": d} for k, d in enumerate(distances)]
+    rows.insert(5, {"kind": "test", "episode": 500, "origin_distance": -99.0})  # tests do not count
+    (folder / "eval.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+
+def test_run_metrics_by_hand():
+    rows = [
+        {"kind": "eval", "episode": 100 * (k + 1), "origin_distance": d} for k, d in enumerate([2.0] * 3 + [10.0] * 5)
+    ]
+    rows += [
+        {"kind": "eval", "episode": 900 + 100 * k, "origin_distance": d} for k, d in enumerate([4, 6, 8, 9, 9.5, 7])
+    ]
+    m = study.run_metrics(rows, 800)
+    assert m["before"] == 10.0  # the last five before the failure, not the early 2 m
+    assert m["drop"] == pytest.approx(10 - (4 + 6 + 8 + 9 + 9.5) / 5)
+    assert m["regain"] == 400.0  # 9 m >= 0.9 x 10 m first at episode 1200
+    assert m["final"] == pytest.approx((6 + 8 + 9 + 9.5 + 7) / 5)
+    never = study.run_metrics(rows[:8] + [{"kind": "eval", "episode": 900, "origin_distance": 3.0}], 800)
+    assert math.isnan(never["regain"])
+    with pytest.raises(ValueError):
+        study.run_metrics(rows[:8], 800)  # nothing after the failure yet
+
+
+def test_censored_differences_and_the_sign_test():
+    assert study.censored_diff(math.nan, math.nan) == 0.0
+    assert study.censored_diff(math.nan, 300.0) == math.inf and study.censored_diff(200.0, 300.0) == -100.0
+    assert study.sign_test([1.0, 2.0, 3.0]) == pytest.approx(0.25)  # 2 x 0.5^3
+    assert study.sign_test([1.0, 0.0, -1.0, 2.0]) == pytest.approx(1.0)  # ties dropped: 2 of 3
+    assert math.isnan(study.sign_test([0.0]))
+
+
+def test_the_study_pairs_each_ca_variant_with_mqf_seed_by_seed(tmp_path):
+    runs = tmp_path / "runs"
+    for seed in (1, 2, 3):
+        write_run(runs, f"study__mqf__{seed}", "MQF", seed, [4.0, 5.0, 6.0, 7.0, 8.0, 8.0])  # never regains 9 m
+        write_run(runs, f"study__ca__{seed}", "CA-MQF", seed, [4.0, 6.0, 9.0, 9.0, 9.0, 9.0 + seed])
+        write_run(runs, f"study__g2__{seed}", "CA-MQF", seed, [9.0] * 6, graph=GRAPH2)
+    write_run(runs, "other__mqf__1", "MQF", 1, [1.0] * 6)
+    out = tmp_path / "out"
+    cmd = [sys.executable, str(ROOT / "tools" / "study.py"), "--runs-dir", str(runs), "--include", "study__*"]
+    proc = subprocess.run(
+        [*cmd, "--graph-name", f"{GRAPH2}=healthy-legs", "--out-dir", str(out)], capture_output=True, text=True
+    )
+    assert proc.returncode == 0, proc.stderr
+    rows = list(csv.DictReader(open(out / "study.csv")))
+    assert len(rows) == 9 and {r["method"] for r in rows} == {"MQF", "CA-MQF", "CA-MQF [healthy-legs]"}
+    args = study.Args(runs_dir=str(runs), include=["study__*"], graph_name=[f"{GRAPH2}=healthy-legs"])
+    summary, pairs = study.pooled(study.load(args))
+    by = {(r["method"]): r for r in summary}
+    assert by["MQF"]["never"] == 3 and math.isinf(by["MQF"]["regain_median"])
+    assert by["CA-MQF"]["regain_per_seed"] == [300.0] * 3  # 9 m at the third eval after the failure
+    assert by["CA-MQF"]["final_per_seed"] == pytest.approx([(6 + 9 * 3 + 9 + s) / 5 for s in (1, 2, 3)])
+    assert by["CA-MQF"]["final"] == pytest.approx(8.8)  # the mean of 8.6, 8.8, 9.0
+    pair = {p["method"]: p for p in pairs}["CA-MQF"]
+    assert pair["final_diff"] == pytest.approx([(42 + s) / 5 - 6.8 for s in (1, 2, 3)])  # MQF: 5, 6, 7, 8, 8
+    assert pair["final_sign_p"] == pytest.approx(0.25) and pair["regain_sign_p"] == pytest.approx(0.25)
+    assert pair["regain_diff"] == [-math.inf] * 3  # CA regains, MQF never
+    table = (out / "study.md").read_text()
+    assert "CA-MQF [healthy-legs]" in table and "never" in table
+
+
+def test_no_matching_run_is_a_one_line_error(tmp_path):
+    (tmp_path / "runs").mkdir()
+    cmd = [sys.executable, str(ROOT / "tools" / "study.py"), "--runs-dir", str(tmp_path / "runs")]
+    proc = subprocess.run([*cmd, "--out-dir", str(tmp_path / "out")], capture_output=True, text=True)
+    assert proc.returncode == 2 and proc.stderr.startswith("error: ") and proc.stderr.count("\n") == 1
+    assert not (tmp_path / "out").exists()

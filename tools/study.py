@@ -1,0 +1,206 @@
+"""The Ant study's comparison (issue 36): MQF against CA-MQF branched from the same trained teams, per failure,
+seed by seed and pooled, with paired tests across seeds.
+
+    python tools/study.py --runs-dir runs --include "study__*" --out-dir results/ant_study
+    python tools/study.py --runs-dir runs --graph-name "all|self,agent_1>agent_1:0,...=healthy-legs"
+
+A run is grouped by its failure (config.json's malfunction agent, mode and strength), its method (MQF, CA-MQF;
+a CA-MQF graph other than drop_malfunctioning gets its --graph-name label, else the graph text) and its seed.
+From its greedy "eval" rows (origin_distance):
+
+- before: the mean distance of the last 5 evals before the failure (the branch's rows copied from its source);
+- drop: before minus the mean of the first 5 evals after it;
+- regain: episodes from the failure to the first eval at >= 90% of before; censored (never) if none;
+- final: the mean of the last 5 evals.
+
+Pooled rows give the mean over seeds with a Student-t 95% CI and each seed's value (the CIs of one run's
+evaluations would describe that seed only), and the median regain time over seeds (censored: a seed that never
+regains counts as the latest). Paired: each CA variant minus MQF on the same seed and failure, with a two-sided
+sign test (ties dropped; two censored times tie, one censored is the later) and, for the final distance, a
+Wilcoxon signed-rank test. Writes study.md and study.csv.
+"""
+
+from __future__ import annotations
+
+import csv
+import fnmatch
+import json
+import math
+import os
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import tyro
+from scipy import stats
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from report_stats import censored_quantiles, mean_ci  # noqa: E402
+
+WINDOW, REGAIN = 5, 0.9  # evals averaged before / after the failure and at the end; the share to regain
+
+
+@dataclass
+class Args:
+    runs_dir: str = "runs"
+    """folder holding the run folders"""
+    include: list[str] = field(default_factory=lambda: ["*"])
+    """only run folders whose name matches one of these glob patterns"""
+    graph_name: list[str] = field(default_factory=list)
+    """short labels for CA-MQF graphs, GRAPH=LABEL (the text before the last '=')"""
+    out_dir: str = "results/ant_study"
+    """folder for study.md and study.csv"""
+
+
+def run_metrics(rows: list[dict], failed_at: int) -> dict:
+    """before, drop, regain (NaN: never), final from one run's eval rows (see the module docstring)."""
+    evals = sorted((r for r in rows if r.get("kind") == "eval"), key=lambda r: r["episode"])
+    before = [r["origin_distance"] for r in evals if r["episode"] <= failed_at][-WINDOW:]
+    after = [r for r in evals if r["episode"] > failed_at]
+    if not before or not after:
+        raise ValueError("needs eval rows before and after the failure")
+    level = float(np.mean(before))
+    regained = [r["episode"] - failed_at for r in after if r["origin_distance"] >= REGAIN * level]
+    return {
+        "before": level,
+        "drop": level - float(np.mean([r["origin_distance"] for r in after[:WINDOW]])),
+        "regain": float(regained[0]) if regained else math.nan,
+        "final": float(np.mean([r["origin_distance"] for r in after[-WINDOW:]])),
+        "last_episode": after[-1]["episode"],
+    }
+
+
+def load(args: Args) -> list[dict]:
+    labels = dict(entry.rsplit("=", 1) for entry in args.graph_name if "=" in entry)  # graph -> label
+    out = []
+    for folder in sorted(Path(args.runs_dir).iterdir()):
+        if not folder.is_dir() or not any(fnmatch.fnmatch(folder.name, p) for p in args.include):
+            continue
+        if not (folder / "config.json").is_file() or not (folder / "eval.jsonl").is_file():
+            continue
+        config = json.loads((folder / "config.json").read_text())
+        if config.get("env_id", "").startswith("gridworld") or "malfunction_mode" not in config:
+            continue
+        method, graph = config.get("method"), config.get("relational_graph")
+        if method == "CA-MQF" and graph != "drop_malfunctioning":
+            method = f"CA-MQF [{labels.get(graph, graph)}]"
+        strength = config.get("malfunction_strength")
+        failure = config["malfunction_mode"] + ("" if strength is None else f" {strength:g}")
+        rows = [json.loads(line) for line in (folder / "eval.jsonl").read_text().splitlines() if line.strip()]
+        try:
+            metrics = run_metrics(rows, config["malfunction_episode"])
+        except ValueError as e:  # a run still before its failure, say
+            print(f"skipped {folder.name}: {e}", file=sys.stderr)
+            continue
+        labelled = {"run": folder.name, "failure": f"{failure} {config['malfunction_agent']}", "method": method}
+        out.append(labelled | {"seed": config["seed"]} | metrics)
+    return out
+
+
+def sign_test(diffs) -> float:
+    """Two-sided sign test over the non-zero differences (NaN if there are none)."""
+    signs = [d for d in diffs if d != 0 and not math.isnan(d)]
+    if not signs:
+        return math.nan
+    return float(stats.binomtest(sum(d > 0 for d in signs), len(signs), 0.5).pvalue)
+
+
+def censored_diff(a: float, b: float) -> float:
+    """a - b for regain times where NaN means never: never vs never ties (0), never is later than any time."""
+    a, b = (math.inf if math.isnan(x) else x for x in (a, b))
+    return 0.0 if a == b else a - b
+
+
+def pooled(runs: list[dict]) -> tuple[list[dict], list[dict]]:
+    groups, pairs = {}, []
+    for r in runs:
+        groups.setdefault((r["failure"], r["method"]), []).append(r)
+    summary = []
+    for (failure, method), group in sorted(groups.items()):
+        group = sorted(group, key=lambda r: r["seed"])
+        row = {"failure": failure, "method": method, "seeds": [r["seed"] for r in group]}
+        for key in ("before", "drop", "final"):
+            mean, half, _ = mean_ci([r[key] for r in group])
+            row |= {key: float(mean), f"{key}_half": float(half), f"{key}_per_seed": [r[key] for r in group]}
+        times = [math.inf if math.isnan(r["regain"]) else r["regain"] for r in group]
+        row |= {"regain_median": censored_quantiles(times, (0.5,))[0], "regain_per_seed": times}
+        row["never"] = sum(math.isinf(t) for t in times)
+        summary.append(row)
+    for (failure, method), group in sorted(groups.items()):
+        baseline = {r["seed"]: r for r in groups.get((failure, "MQF"), [])}
+        if method == "MQF" or not baseline:
+            continue
+        paired = sorted((r for r in group if r["seed"] in baseline), key=lambda r: r["seed"])
+        final = [r["final"] - baseline[r["seed"]]["final"] for r in paired]
+        regain = [censored_diff(r["regain"], baseline[r["seed"]]["regain"]) for r in paired]
+        wilcoxon = float(stats.wilcoxon(final).pvalue) if len(final) >= 2 and np.any(final) else math.nan
+        pair = {"failure": failure, "method": method, "seeds": [r["seed"] for r in paired], "final_diff": final}
+        pair |= {"final_sign_p": sign_test(final), "final_wilcoxon_p": wilcoxon}
+        pairs.append(pair | {"regain_diff": regain, "regain_sign_p": sign_test(regain)})
+    return summary, pairs
+
+
+def fmt(value: float, half: float = math.nan) -> str:
+    if math.isinf(value):
+        return "never"
+    return f"{value:.2f}" if math.isnan(half) else f"{value:.2f} ± {half:.2f}"
+
+
+def episodes(t: float) -> str:
+    return "never" if math.isinf(t) else f"{t:.0f}"
+
+
+def write(runs: list[dict], summary: list[dict], pairs: list[dict], out: Path) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "study.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(runs[0]))
+        writer.writeheader()
+        writer.writerows(runs)
+    lines = ["# The Ant study: MQF and CA-MQF after the same failures of the same trained teams", ""]
+    lines += [
+        f"Distances in m (greedy evals' origin_distance); before / drop / final over {WINDOW} evals; regain:",
+        f"episodes to the first eval at {REGAIN:.0%} of before (never: censored). Mean over seeds ± Student-t",
+        "95% CI [each seed]; regain: median over seeds [each seed].",
+        "",
+    ]
+    lines += ["| failure | method | seeds | before | drop | final | regain |", "|---|---|---|---|---|---|---|"]
+    for r in summary:
+        cells = [r["failure"], r["method"], ", ".join(map(str, r["seeds"]))]
+        for key in ("before", "drop", "final"):
+            seeds = ", ".join(f"{v:.2f}" for v in r[f"{key}_per_seed"])
+            cells.append(f"{fmt(r[key], r[f'{key}_half'])} [{seeds}]")
+        times = [episodes(t) for t in [r["regain_median"], *r["regain_per_seed"]]]
+        cells.append(f"{times[0]} [{', '.join(times[1:])}]")
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "Paired by seed, CA variant − MQF (two-sided sign test; Wilcoxon signed-rank for the final distance):",
+        "",
+    ]
+    lines += ["| failure | method | seeds | final distance − MQF's | sign p | Wilcoxon p | regain − MQF's | sign p |"]
+    lines += ["|---|---|---|---|---|---|---|---|"]
+    for p in pairs:
+        final = ", ".join(f"{d:+.2f}" for d in p["final_diff"])
+        regain = ", ".join({-math.inf: "MQF never", math.inf: "CA never"}.get(d, f"{d:+.0f}") for d in p["regain_diff"])
+        cells = [p["failure"], p["method"], ", ".join(map(str, p["seeds"])), final, fmt(p["final_sign_p"])]
+        cells += [fmt(p["final_wilcoxon_p"]), regain, fmt(p["regain_sign_p"])]
+        lines.append("| " + " | ".join(cells) + " |")
+    (out / "study.md").write_text("\n".join(lines) + "\n")
+
+
+def main(args: Args) -> None:
+    runs = load(args)
+    if not runs:
+        raise ValueError(f"no Ant run with eval rows in {args.runs_dir} matches {args.include}")
+    summary, pairs = pooled(runs)
+    write(runs, summary, pairs, Path(args.out_dir))
+    print(f"wrote {args.out_dir}/study.md and study.csv ({len(runs)} runs)")
+
+
+if __name__ == "__main__":
+    try:
+        main(tyro.cli(Args))
+    except (ValueError, OSError, KeyError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
