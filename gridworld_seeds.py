@@ -142,6 +142,9 @@ if __name__ == "__main__":
     torch.set_flush_denormal(True)
     with experiment.one_line_errors():
         experiment.check([(len(set(cli.seeds)) == len(cli.seeds) > 0, "--seeds must name distinct seeds")])
+        experiment.check(
+            [(not cli.track, "--track: W&B holds one run per process; track seeds with the one-seed script")]
+        )
         opened = [open_seed(module, cli, given - {"seeds"}, seed, int(time.time())) for seed in cli.seeds]
         seeds = [s for s in opened if s is not None]
         if not seeds:

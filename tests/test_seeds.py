@@ -91,6 +91,7 @@ def test_sigterm_checkpoints_every_seed_and_resume_finishes_the_same_logs(tmp_pa
         (["vdn_ca", "--seeds", "1", "--relational-graph", "blue_priority"], "unknown relational graph"),
         (["idqn", "--seeds", "1", "--learning-rate", "nan"], "--learning-rate"),
         (["sarsa", "--seeds", "1"], "sarsa"),
+        (["idqn", "--seeds", "1", "2", "--track"], "--track"),
     ],
 )
 def test_bad_input_is_one_line_and_writes_nothing(tmp_path, argv, message):
