@@ -126,6 +126,13 @@ def test_the_gridworld_protocol_runs_every_seed_of_a_method_in_one_process(fake,
     assert runner.main(args, []) == 0 and "3 complete (skipped)" in capsys.readouterr().out
 
 
+def test_a_protocol_may_run_only_some_of_its_methods(fake):
+    args = runner.Args(protocol="ant", scripts_dir=str(fake), workdir=str(fake), seeds=[4], methods=["mqf", "ca-mqf"])
+    assert [j.name for j in runner.plan(args, [])] == ["ant__mqf__4", "ant__ca-mqf__4"]
+    with pytest.raises(ValueError, match="--methods: sac not in the ant protocol"):
+        runner.plan(runner.Args(protocol="ant", scripts_dir=str(fake), workdir=str(fake), methods=["sac"]), [])
+
+
 def test_protocol_presets(fake):
     jobs = runner.plan(
         runner.Args(protocol="gridworld", scripts_dir=str(fake), workdir=str(fake), batch_seeds=False), []

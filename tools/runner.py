@@ -83,6 +83,8 @@ class Args:
     """#SBATCH --mem per run"""
     slurm_max_parallel: int = 0
     """at most this many array tasks at once (the %N of --array); 0: no limit"""
+    methods: list[str] | None = None
+    """with --protocol: only these of its methods (e.g. mqf ca-mqf; default: all)"""
     batch_seeds: bool = True
     """gridworld protocol: every seed of a method in one process (gridworld_seeds.py, the same logs); off: a
     process per seed"""
@@ -178,8 +180,16 @@ def plan(args: Args, extra: list[str]) -> list[Job]:
         if opt.split("=")[0] in RESERVED:
             raise ValueError(f"{opt.split('=')[0]} after -- is set by the runner; remove it")
     if args.protocol:
+        known = [label for label, _, _ in PROTOCOLS[args.protocol]["runs"]]
+        unknown = sorted(set(args.methods or []) - set(known))
+        if unknown:
+            raise ValueError(
+                f"--methods: {', '.join(unknown)} not in the {args.protocol} protocol ({', '.join(known)})"
+            )
         methods = [
-            (label, str(Path(args.scripts_dir) / s), opts) for label, s, opts in PROTOCOLS[args.protocol]["runs"]
+            (label, str(Path(args.scripts_dir) / s), opts)
+            for label, s, opts in PROTOCOLS[args.protocol]["runs"]
+            if args.methods is None or label in args.methods
         ]
         seeds = args.seeds or PROTOCOLS[args.protocol]["seeds"]
         prefix = args.name_prefix or args.protocol
