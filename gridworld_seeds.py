@@ -187,7 +187,7 @@ if __name__ == "__main__":
 
     while active := [s for s in seeds if s.loop.episode < args.total_episodes]:
         for s in active:
-            s.epsilon = vdn_ca.linear_schedule(
+            s.epsilon = module.linear_schedule(
                 args.start_e, args.end_e, args.exploration_episodes, s.loop.episode - s.loop.epsilon_origin
             )
             s.obs = s.env.reset_array(seed=envs.episode_seed(s.run.args.seed, 0, s.loop.episode))
