@@ -126,6 +126,16 @@ def test_the_gridworld_protocol_runs_every_seed_of_a_method_in_one_process(fake,
     assert runner.main(args, []) == 0 and "3 complete (skipped)" in capsys.readouterr().out
 
 
+def test_seed_in_an_option_after_the_separator_becomes_each_runs_seed(fake):
+    """The Ant study branches each seed from its own team: --branch-from runs/ant__mqf__{seed}/malfunction.pt."""
+    extra = ["--branch-from", "runs/ant__mqf__{seed}/malfunction.pt", "--total-episodes", "20"]
+    jobs = runner.plan(args_for(fake, seeds=[4, 5], grid=["algo=mqf,ca-mqf"], name_prefix="study"), extra)
+    froms = {j.name: j.cmd[j.cmd.index("--branch-from") + 1] for j in jobs}
+    assert froms == {
+        f"study__fake-{a}__{s}": f"runs/ant__mqf__{s}/malfunction.pt" for a in ("mqf", "ca-mqf") for s in (4, 5)
+    }
+
+
 def test_a_protocol_may_run_only_some_of_its_methods(fake):
     args = runner.Args(protocol="ant", scripts_dir=str(fake), workdir=str(fake), seeds=[4], methods=["mqf", "ca-mqf"])
     assert [j.name for j in runner.plan(args, [])] == ["ant__mqf__4", "ant__ca-mqf__4"]

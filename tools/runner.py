@@ -8,8 +8,9 @@
     python tools/runner.py --protocol gridworld --backend slurm # write slurm/array-<time>.sbatch + commands
     python tools/runner.py --protocol gridworld --backend ray --ray-address auto   # an existing Ray cluster
 
-Everything after "--" is passed unchanged to every training command (the scripts' own options, e.g.
-"-- --total-episodes 2000"); the runner's options come before it. In the ant protocol CA-MQF branches from MQF's
+Everything after "--" is passed to every training command (the scripts' own options, e.g.
+"-- --total-episodes 2000"), with "{seed}" replaced by the run's seed (e.g. "-- --branch-from
+runs/ant__mqf__{seed}/malfunction.pt": each seed branches from its own team); the runner's options come before it. In the ant protocol CA-MQF branches from MQF's
 runs/ant__mqf__<seed>/malfunction.pt (the two are identical until the graph switches) and starts once
 that file exists. Each run gets a deterministic --run-name
 (<prefix>__<label>__<seed>, e.g. gridworld__ca-vdn__3) and its stdout+stderr go to
@@ -227,9 +228,12 @@ def plan(args: Args, extra: list[str]) -> list[Job]:
         wait_for = f"runs/{run_name(after, combo, seed)}/malfunction.pt" if after else None
         opts = [wait_for if o.startswith("BRANCH:") else o for o in opts]
         cmd = [args.python, str(Path(script).resolve()), *opts, *grid_opts, "--seed", str(seed)]
-        cmd += ["--run-name", name, *extra] + ["--resume"] * (state == "resume")
+        own = [o.replace("{seed}", str(seed)) for o in extra]  # e.g. --branch-from runs/ant__mqf__{seed}/malfunction.pt
+        cmd += ["--run-name", name, *own] + ["--resume"] * (state == "resume")
         jobs.append(Job(name, cmd, state, after and run_name(after, combo, seed), wait_for))
     if args.protocol == "gridworld" and args.batch_seeds:
+        if any("{seed}" in o for o in extra):
+            raise ValueError("{seed} after -- differs by seed: run the gridworld protocol with --no-batch-seeds")
         return batch_jobs(jobs, seeds, Path(args.scripts_dir) / "gridworld_seeds.py")
     if args.protocol and PROTOCOLS[args.protocol].get("seed_major"):
         late, labels = PROTOCOLS[args.protocol]["late"], [m[0] for m in methods]
