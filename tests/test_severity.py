@@ -46,11 +46,12 @@ def test_a_failure_that_changes_nothing_loses_nothing_and_the_episodes_are_paire
 def test_the_map_covers_every_mode_leg_and_pair_and_pools_over_teams(team, tmp_path):
     out = tmp_path / "sev"
     cmd = [sys.executable, str(ROOT / "tools" / "severity.py"), str(team), str(team), "--episodes", "2"]
-    proc = subprocess.run([*cmd, "--out-dir", str(out)], env=ENV, capture_output=True, text=True)
+    proc = subprocess.run([*cmd, "--workers", "2", "--out-dir", str(out)], env=ENV, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
     rows = list(csv.DictReader(open(out / "severity.csv")))
     per_team = 6 * 4 + 2 * 6  # six failures on each of four legs; zero and lock on each of the six pairs
     assert len(rows) == 2 * per_team
+    assert rows[:per_team] == rows[per_team:]  # the same team in two worker processes: the same numbers
     assert {r["failure"] for r in rows} == {"zero", "lock", "reversed", "weak 0.25", "noisy 0.5", "noisy 1"}
     raw = [json.loads(line) for line in open(out / "severity.jsonl")]
     assert len(raw) == 2 * per_team and all(len(r["distance"]) == 2 for r in raw)

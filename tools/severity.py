@@ -5,7 +5,7 @@ fails) and every failure (mode x leg, and two legs at once), greedy test episode
 the same episodes healthy (the same episode seeds and action samples, so the two are paired):
 
     python tools/severity.py runs/ant__mqf__4/malfunction.pt runs/ant__mqf__5/malfunction.pt \
-        --episodes 200 --out-dir results/severity
+        --episodes 200 --out-dir results/severity --workers 2     # a team per core
 
 Per team and failure: the distance from the origin at the episode's end, the team return, its control-cost
 part (the failed legs' torques leave the control cost, so a failure can raise the return while the ant walks
@@ -20,8 +20,10 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import itertools
 import json
+import multiprocessing
 import os
 import sys
 from dataclasses import dataclass, field
@@ -52,6 +54,8 @@ class Args:
     """modes tried on every pair of legs at once"""
     out_dir: str = "results/severity"
     """folder for severity.md/.csv/.jsonl and fig_severity.png"""
+    workers: int = 1
+    """teams measured at a time, one process each (the results do not depend on it)"""
 
 
 def load_team(path: str):
@@ -143,6 +147,13 @@ def measure(path: str, episodes: int, pair_modes: list[str], raw) -> list[dict]:
     return rows
 
 
+def measure_team(job: tuple) -> tuple[list[dict], str]:
+    """measure() in a worker process: its rows and its per-episode lines."""
+    torch.set_num_threads(1)
+    raw = io.StringIO()
+    return measure(*job, raw), raw.getvalue()
+
+
 def pooled(rows: list[dict]) -> list[dict]:
     """Per failure and legs: the mean over teams (seeds) with a t CI over them, and each team's value."""
     out = []
@@ -226,8 +237,8 @@ def figure(pool: list[dict], out: Path) -> None:
 
 def main(args: Args) -> None:
     torch.set_num_threads(1)  # one greedy action at a time: a second thread only waits (25x slower on a busy core)
-    if args.episodes < 2:
-        raise ValueError("--episodes must be >= 2")
+    if args.episodes < 2 or args.workers < 1:
+        raise ValueError("--episodes must be >= 2 and --workers >= 1")
     for mode in args.pair_modes:
         if mode not in envs.MALFUNCTION_MODES:
             raise ValueError(f"--pair-modes: unknown mode {mode!r} (modes: {', '.join(envs.MALFUNCTION_MODES)})")
@@ -237,10 +248,14 @@ def main(args: Args) -> None:
         load_team(path)
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    rows = []
-    with open(out / "severity.jsonl", "w") as raw:
-        for path in args.checkpoints:
-            rows += measure(path, args.episodes, args.pair_modes, raw)
+    jobs = [(path, args.episodes, args.pair_modes) for path in args.checkpoints]
+    if args.workers > 1:
+        with multiprocessing.get_context("spawn").Pool(min(args.workers, len(jobs))) as workers:
+            results = workers.map(measure_team, jobs)  # in the order of the checkpoints
+    else:
+        results = [measure_team(job) for job in jobs]
+    rows = [row for team_rows, _ in results for row in team_rows]
+    (out / "severity.jsonl").write_text("".join(lines for _, lines in results))
     pool = pooled(rows)
     write(rows, pool, out)
     figure(pool, out)
