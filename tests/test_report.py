@@ -421,7 +421,8 @@ MISSING = [s for s in ("vdn_ca.py", "iqf_mqf_ca.py") if not (ROOT / s).exists()]
 
 @pytest.mark.skipif(bool(MISSING), reason=f"training scripts not written yet: {MISSING}")
 def test_runner_and_report_on_tiny_real_runs(tmp_path):
-    """CA-VDN x 2 seeds through the runner, one CA-MQF run beside it: every table and figure file."""
+    """CA-VDN x 2 seeds through the runner (the gridworld protocol: one process for both), one CA-MQF run beside
+    it: every table and figure file."""
     ant = ["--total-episodes", "4", "--malfunction-episode", "2", "--eval-every", "2", "--eval-episodes", "1"]
     ant += [
         "--test-episodes",
@@ -441,15 +442,9 @@ def test_runner_and_report_on_tiny_real_runs(tmp_path):
         stderr=subprocess.STDOUT,
         text=True,
     )
-    cmd = [
-        sys.executable,
-        str(ROOT / "tools" / "runner.py"),
-        "--script",
-        str(ROOT / "vdn_ca.py"),
-        "--seeds",
-        "1",
-        "2",
-    ]
+    # the grid-world protocol's CA-VDN: both seeds in one gridworld_seeds.py process
+    cmd = [sys.executable, str(ROOT / "tools" / "runner.py"), "--protocol", "gridworld", "--methods", "ca-vdn"]
+    cmd += ["--seeds", "1", "2"]
     cmd += ["--name-prefix", "tiny", "--workers", "2", "--workdir", str(tmp_path), "--"]
     cmd += [
         "--total-episodes",
@@ -480,7 +475,9 @@ def test_runner_and_report_on_tiny_real_runs(tmp_path):
         assert (out / name).stat().st_size > 0
     for name in ("fig_gridworld_curves.png", "fig_ant_curves.png", "fig_ant_trajectories.png"):
         assert (out / name).read_bytes()[:4] == b"\x89PNG"
-    summaries = [json.loads((tmp_path / "runs" / f"tiny__vdn_ca__{s}" / "summary.json").read_text()) for s in (1, 2)]
+    summaries = [json.loads((tmp_path / "runs" / f"tiny__ca-vdn__{s}" / "summary.json").read_text()) for s in (1, 2)]
+    configs = [json.loads((tmp_path / "runs" / f"tiny__ca-vdn__{s}" / "config.json").read_text()) for s in (1, 2)]
+    assert [c["seeds_in_process"] for c in configs] == [[1, 2], [1, 2]]
     t1 = {(r["phase"], r["agent"], r["method"]): r for r in read_csv(out / "table1.csv")}
     for phase, agent in (("after", "sum"), ("before", "green")):
         values = [s[phase]["team_return"] if agent == "sum" else s[phase]["returns"][agent] for s in summaries]
