@@ -39,6 +39,8 @@ from relational import graph_now, graph_sequence
 
 @dataclass
 class IdqnSeeds(idqn.Args):
+    """idqn.py's IDQN, every seed in one process (idqn.py's options, --seeds for --seed)"""
+
     seed: tyro.conf.Suppress[int] = 1
     resume: bool = False
     """continue each seed from its checkpoint.pt; a complete seed is left as it is, one never started starts"""
@@ -48,6 +50,8 @@ class IdqnSeeds(idqn.Args):
 
 @dataclass
 class VdnCaSeeds(vdn_ca.Args):
+    """vdn_ca.py's VDN and CA-VDN, every seed in one process (vdn_ca.py's options, --seeds for --seed)"""
+
     seed: tyro.conf.Suppress[int] = 1
     resume: bool = False
     """continue each seed from its checkpoint.pt; a complete seed is left as it is, one never started starts"""
