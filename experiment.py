@@ -404,17 +404,18 @@ class Run:
         content["loop"] = dataclasses.asdict(dataclasses.replace(loop, wall_time_s=self.wall_time(loop)))
         save_file(os.path.join(self.dir, name), self.script, self.format, content | (extra or {}))
 
-    def checkpoint(self, loop, rng: np.random.Generator, extra=None, exit_on_stop=True, **state) -> None:
+    def checkpoint(self, loop, rng: np.random.Generator, extra=None, stop=None, **state) -> None:
         """At an episode's end: checkpoint.pt every --checkpoint-every episodes and after SIGTERM or Ctrl-C,
-        which then exit with 130 (rerun with --resume to continue; gridworld_seeds.py exits once every seed
-        has saved)."""
-        args, stopping = self.args, bool(STOP) and loop.episode < self.args.total_episodes
+        which then exit with 130 (rerun with --resume to continue). stop: whether to stop, decided by the
+        caller, who then exits itself (gridworld_seeds.py reads STOP once per round, so every seed saves)."""
+        args, asked = self.args, bool(STOP) if stop is None else stop
+        stopping = asked and loop.episode < args.total_episodes
         due = args.checkpoint_every and loop.episode % args.checkpoint_every == 0 and loop.episode < args.total_episodes
         if stopping or due:
             self.save("checkpoint.pt", loop, rng, extra, **state)
         if stopping:
             print(f"stopped at episode {loop.episode}; checkpoint written; continue: --resume --run-name {self.name}")
-        if stopping and exit_on_stop:
+        if stopping and stop is None:
             sys.exit(130)
 
     def finish(self, loop, method: str, env_id: str, model: dict) -> None:

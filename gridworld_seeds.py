@@ -262,6 +262,7 @@ if __name__ == "__main__":
                     s.loop.n_updates + args.train_iterations,
                 )
 
+        stop = bool(experiment.STOP)  # SIGTERM or Ctrl-C, read once a round: every seed saves, or none
         for s in active:  # the one-seed script's episode end, seed by seed
             loop, seed = s.loop, s.run.args.seed
             if loop.episode % args.target_network_frequency == 0:
@@ -299,8 +300,8 @@ if __name__ == "__main__":
             greedy_return = s.last_row.get("team_return", float("nan"))
             s.run.progress(loop, f"epsilon {s.epsilon:.2f} | greedy team return {greedy_return:+.0f}")
             s.optimizer.state.update({p: optimizer.state[p] for p in s.q_network.parameters() if p in optimizer.state})
-            s.run.checkpoint(loop, s.rng, exit_on_stop=False, **s.state())
+            s.run.checkpoint(loop, s.rng, stop=stop, **s.state())
             if loop.episode == args.total_episodes:
                 s.run.finish(loop, method, "gridworld", {"nets": {"q_network": s.q_network.state_dict()}})
-        if experiment.STOP and any(s.loop.episode < args.total_episodes for s in seeds):
+        if stop and any(s.loop.episode < args.total_episodes for s in seeds):
             sys.exit(130)  # every seed has written its checkpoint

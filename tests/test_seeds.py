@@ -56,14 +56,13 @@ def test_each_seed_writes_the_one_seed_scripts_log(tmp_path, method, options):
 def test_sigterm_checkpoints_every_seed_and_resume_finishes_the_same_logs(tmp_path):
     """SIGTERM: every seed writes its checkpoint, the process exits with 130; --resume continues each seed to the
     log an uninterrupted one-seed run writes. A seed already complete is left as it is."""
-    budget = [*TINY, "--total-episodes", "120", "--malfunction-episode", "60", "--checkpoint-every", "1000"]
+    budget = [*TINY, "--total-episodes", "300", "--malfunction-episode", "150", "--checkpoint-every", "1000"]
     command = [sys.executable, os.path.join(ROOT, "gridworld_seeds.py"), "vdn_ca", "--seeds", "1", "2", *budget]
     proc = subprocess.Popen([*command, "--run-name", "b"], cwd=tmp_path, stdout=subprocess.PIPE, text=True)
-    deadline = time.time() + 300
-    while not any(tmp_path.glob("runs/b__2/eval.jsonl")) and time.time() < deadline:
-        time.sleep(0.05)
-    time.sleep(1.0)  # some episodes in
-    proc.send_signal(signal.SIGTERM)
+    log, deadline = tmp_path / "runs" / "b__2" / "eval.jsonl", time.time() + 300
+    while not (log.exists() and log.read_text()) and time.time() < deadline:  # the loop runs: a row is written
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGTERM)  # a few episodes in, long before the 300th
     out, _ = proc.communicate(timeout=300)
     assert proc.returncode == 130, out[-2000:]
     for seed in (1, 2):
@@ -81,6 +80,31 @@ def test_sigterm_checkpoints_every_seed_and_resume_finishes_the_same_logs(tmp_pa
         code, _, err = run_script("vdn_ca.py", tmp_path, *budget, "--seed", seed, "--run-name", f"s__{seed}")
         assert code == 0, err[-3000:]
         assert eval_bytes(tmp_path / "runs" / f"b__{seed}") == eval_bytes(tmp_path / "runs" / f"s__{seed}")
+
+
+def test_a_stop_that_comes_between_two_seeds_checkpoints_still_saves_every_seed(tmp_path, monkeypatch):
+    """SIGTERM read seed by seed let a signal that came after seed 1 had passed its checkpoint save only seed 2,
+    then exit: seed 1 lost its episodes. The stop is read once a round, so both save at the same episode."""
+    import torch
+
+    import experiment
+
+    monkeypatch.setattr(experiment, "STOP", [])
+    progress = experiment.Run.progress
+
+    def signal_during_seed_2(self, loop, text):  # SIGTERM arrives after seed 1's checkpoint call
+        progress(self, loop, text)
+        if self.name == "b__2" and loop.episode == 7:
+            experiment.STOP.append(15)
+
+    monkeypatch.setattr(experiment.Run, "progress", signal_during_seed_2)
+    code, _, err = run_script("gridworld_seeds.py", tmp_path, "vdn_ca", "--seeds", 1, 2, *TINY, "--run-name", "b")
+    assert code == 130, err[-3000:]
+    episodes = [
+        torch.load(tmp_path / "runs" / f"b__{k}" / "checkpoint.pt", weights_only=True)["loop"]["episode"]
+        for k in (1, 2)
+    ]
+    assert episodes == [8, 8]
 
 
 @pytest.mark.parametrize(
