@@ -19,6 +19,7 @@ import torch
 import tyro
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import experiment  # noqa: E402
 import iqf_mqf_ca  # noqa: E402
 from iqf_mqf_ca import Args as QFArgs  # noqa: E402
 from iqf_mqf_ca import Basis, StackedQFunctionals, greedy_actions, max_q  # noqa: E402
@@ -39,30 +40,15 @@ class Args:
 def load(path: str) -> tuple[dict, QFArgs]:
     """An iqf_mqf_ca.py checkpoint.pt or malfunction.pt (weights only: never runs code) and its run's options;
     ValueError if it is anything else or lacks a part this tool reads."""
-    if not os.path.isfile(path):
-        raise ValueError(f"no checkpoint at {path}")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:
-        raise ValueError(f"cannot read {path} as a weights-only checkpoint ({type(e).__name__})") from None
-    found = (ckpt.get("script"), ckpt.get("format")) if isinstance(ckpt, dict) else (None, None)
-    wanted = (iqf_mqf_ca.SCRIPT, iqf_mqf_ca.CHECKPOINT_FORMAT)
-    if found != wanted:
-        raise ValueError(
-            f"{path} is not a {wanted[0]} checkpoint of format {wanted[1]} (it says {found[0]}, {found[1]})"
-        )
+    ckpt = experiment.load_checkpoint(path, iqf_mqf_ca.SCRIPT, iqf_mqf_ca.CHECKPOINT_FORMAT, needs=("args", "nets"))
     if not isinstance(ckpt.get("memory"), dict):
         need = "needs a checkpoint.pt or malfunction.pt of the run (--keep-checkpoint keeps the last one)"
         raise ValueError(f"{path} holds no replay memory (a model.pt?): inspect_q {need}")
     missing = [f"memory.{k}" for k in ("obs", "actions", "rewards", "pos") if k not in ckpt["memory"]]
-    missing += [
-        f"nets.{k}" for k in ("qf", "target") if not isinstance(ckpt.get("nets"), dict) or k not in ckpt["nets"]
-    ]
-    missing += [k for k in ("args", "loop") if not isinstance(ckpt.get(k), dict)]
-    if missing or "episode" not in ckpt.get("loop", {}):
-        raise ValueError(
-            f"{path} lacks {', '.join(missing or ['loop.episode'])}: not a whole {iqf_mqf_ca.SCRIPT} checkpoint"
-        )
+    nets, loop = (part if isinstance(part, dict) else {} for part in (ckpt["nets"], ckpt.get("loop")))
+    missing += [f"nets.{k}" for k in ("qf", "target") if k not in nets] + ["loop.episode"] * ("episode" not in loop)
+    if missing:
+        raise ValueError(f"{path} lacks {', '.join(missing)}: not a whole {iqf_mqf_ca.SCRIPT} checkpoint")
     try:
         return ckpt, QFArgs(**ckpt["args"])
     except TypeError as e:
