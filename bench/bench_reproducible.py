@@ -1,8 +1,9 @@
 """What reproducible numerics cost: each script family's short run with MKL's and ATen's default code paths, then
 with the paths that do not depend on the CPU (MKL_CBWR=COMPATIBLE, ATEN_CPU_CAPABILITY=default), side by side.
 
-    python bench/bench_reproducible.py                          # grid-world, Q-Functionals, MADDPG; 2 repeats
+    python bench/bench_reproducible.py                          # every family below; 2 repeats
     python bench/bench_reproducible.py --family grid --repeats 3
+    python bench/bench_reproducible.py --family grid-seeds      # ten seeds in one process (gridworld_seeds.py)
 
 MKL picks its kernels per CPU (MKL_CBWR=AVX2 is honoured on Intel CPUs only), and ATen its vector width, so
 the same seed rounds differently on another CPU model. COMPATIBLE is the one MKL branch its documentation
@@ -24,6 +25,8 @@ ANT = ["--max-episode-steps", "100", "--learning-starts", "1000", "--eval-every"
 ANT += ["--test-episodes", "2"]
 FAMILIES = {  # a short run with learning for most of it
     "grid": ["vdn_ca.py", "--total-episodes", "300", "--malfunction-episode", "150"],
+    "grid-seeds": ["gridworld_seeds.py", "vdn_ca", "--seeds", *map(str, range(1, 11))]
+    + ["--total-episodes", "150", "--malfunction-episode", "75"],
     "qf": ["iqf_mqf_ca.py", "--algo", "mqf", "--total-episodes", "30", "--malfunction-episode", "15", *ANT],
     "maddpg": ["maddpg.py", "--total-episodes", "30", "--malfunction-episode", "15", *ANT],
 }
@@ -35,10 +38,13 @@ def timed_run(command: list[str], environment: dict) -> tuple[float, bytes]:
         argv = [sys.executable, os.path.join(ROOT, script), *options, "--checkpoint-every", "0", "--run-name", "r"]
         env = {k: v for k, v in os.environ.items() if k not in REPRODUCIBLE} | environment | {"MUJOCO_GL": "egl"}
         subprocess.run(argv, cwd=tmp, env=env, check=True, stdout=subprocess.DEVNULL)
-        with open(os.path.join(tmp, "runs", "r", "summary.json")) as f:
-            seconds = json.load(f)["wall_time_s"]
-        with open(os.path.join(tmp, "runs", "r", "eval.jsonl"), "rb") as f:
-            return seconds, f.read()
+        runs = sorted(os.listdir(os.path.join(tmp, "runs")))  # r, or r__1 ... r__10 for every seed in one process
+        seconds = []
+        for run in runs:
+            with open(os.path.join(tmp, "runs", run, "summary.json")) as f:
+                seconds.append(json.load(f)["wall_time_s"])
+        with open(os.path.join(tmp, "runs", runs[0], "eval.jsonl"), "rb") as f:
+            return max(seconds), f.read()
 
 
 def main() -> None:
