@@ -320,29 +320,24 @@ def test_ca_vdn_learns_the_rescue(tmp_path):
     """Short CA-VDN runs: before the malfunction all four agents consume (6 each); after it, the greedy team
     consumes every resource with green pushed onto one (green's reward > 0 needs that: it cannot move)."""
     seeds, outcomes = (1, 2, 3, 4, 5, 6), []
+    # Two processes of three seeds (gridworld_seeds.py: each seed's log is the one vdn_ca.py --seed k writes),
+    # one per core: 215 s against 276 s for six one-seed processes on two 2 GHz AMD cores, the same six logs.
     procs = [
         subprocess.Popen(
-            [
-                sys.executable,
-                os.path.join(REPO, "vdn_ca.py"),
-                *LEARN,
-                "--seed",
-                str(s),
-                "--run-name",
-                f"s{s}",
-            ],
+            [sys.executable, os.path.join(REPO, "gridworld_seeds.py"), "vdn_ca", *LEARN, "--run-name", "s"]
+            + ["--seeds", *map(str, group)],
             cwd=tmp_path,
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
             text=True,
         )
-        for s in seeds
+        for group in (seeds[:3], seeds[3:])
     ]
     for p in procs:
         _, stderr = p.communicate(timeout=900)
         assert p.returncode == 0, stderr
     for s in seeds:
-        summary = json.loads((tmp_path / "runs" / f"s{s}" / "summary.json").read_text())
+        summary = json.loads((tmp_path / "runs" / f"s__{s}" / "summary.json").read_text())
         after = summary["after"]
         outcomes.append((summary["before"]["returns"], after["returns"], after["consumed"]))
     rescued = [all(consumed.values()) and after["green"] > 0 for _, after, consumed in outcomes]
