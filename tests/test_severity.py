@@ -71,3 +71,28 @@ def test_a_file_that_is_not_a_malfunction_pt_is_a_one_line_error(tmp_path):
     proc = subprocess.run(cmd, env=ENV, capture_output=True, text=True)
     assert proc.returncode == 2 and proc.stderr.startswith("error: ") and proc.stderr.count("\n") == 1
     assert not out.exists()  # nothing written
+
+
+def test_a_team_file_plays_the_same_episodes_as_its_malfunction_pt(team, tmp_path):
+    """tools/team.py keeps only what plays the team: a fraction of the file, the same greedy episodes."""
+    slim = tmp_path / "teams" / "m.pt"
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "tools" / "team.py"), str(team), str(slim)], env=ENV, capture_output=True, text=True
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "memory" not in torch.load(slim, weights_only=True) and slim.stat().st_size < team.stat().st_size / 2
+    torch.set_num_threads(1)
+    played = []
+    for path in (team, slim):
+        policy, args, env, angles = severity.load_team(str(path))
+        env.set_malfunction(["agent_2"], "lock", angles["agent_2"])
+        played.append((severity.play(env, policy, args.seed, 2), angles))
+    assert played[0] == played[1]
+    proc = subprocess.run(  # a team file is not a malfunction.pt: it cannot be slimmed again, nor branched
+        [sys.executable, str(ROOT / "tools" / "team.py"), str(slim), str(tmp_path / "again.pt")],
+        env=ENV,
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 2 and proc.stderr.startswith("error: ") and proc.stderr.count("\n") == 1
+    assert not (tmp_path / "again.pt").exists()

@@ -7,6 +7,8 @@ the same episodes healthy (the same episode seeds and action samples, so the two
     python tools/severity.py runs/ant__mqf__4/malfunction.pt runs/ant__mqf__5/malfunction.pt \
         --episodes 200 --out-dir results/severity --workers 2     # a team per core
 
+A team file of tools/team.py (the malfunction.pt without its replay memory: a few MB, to commit) does as well.
+
 Per team and failure: the distance from the origin at the episode's end, the team return, its control-cost
 part (the failed legs' torques leave the control cost, so a failure can raise the return while the ant walks
 less), and the share of episodes that end upside down. "Lost" is healthy minus failed, paired by episode,
@@ -47,7 +49,8 @@ FAILURES = [("zero", None), ("lock", None), ("reversed", None), ("weak", 0.25), 
 @dataclass
 class Args:
     checkpoints: tyro.conf.Positional[list[str]]
-    """malfunction.pt files of trained teams (iqf_mqf_ca.py or maddpg.py, --malfunction-checkpoint)"""
+    """malfunction.pt files of trained teams (iqf_mqf_ca.py or maddpg.py, --malfunction-checkpoint), or their
+    team files (tools/team.py)"""
     episodes: int = 200
     """greedy test episodes per team and failure (the healthy ones are the same episodes)"""
     pair_modes: list[str] = field(default_factory=lambda: ["zero", "lock"])
