@@ -61,8 +61,5 @@ def main(args: Args) -> None:
 
 
 if __name__ == "__main__":
-    try:
+    with experiment.one_line_errors():  # bad input: one `error:` line, exit 2
         main(tyro.cli(Args))
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
