@@ -8,20 +8,23 @@ and which runs wrote the very same log.
 
 Per Table I cell (phase x agent x method): both means with their 95% t intervals over seeds and whether the
 regenerated mean falls inside the committed interval (a zero-width interval, where every seed scored the same,
-holds only the same value). Per method: rescued and at-the-optimum counts, with Fisher's exact test (two-sided)
-of committed against regenerated. With --runs, the number of runs whose eval.jsonl is byte for byte the
-committed one (the same numbers need the same CPU model: the runs' config.json records it).
+holds only the same value); with --runs also the two-sided Mann-Whitney U test of the per-seed values (each
+run's summary.json), since a mean outside the other sample's interval is common by chance alone. Per method:
+the rescued and at-the-optimum counts with Fisher's exact test, and the episodes to the first rescue
+(runs.csv) with the Mann-Whitney U test. With --runs, the number of runs whose eval.jsonl is byte for byte
+the committed one (the same numbers need the same CPU model: the runs' config.json records it).
 """
 
 from __future__ import annotations
 
 import csv
+import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import tyro
-from scipy.stats import fisher_exact
+from scipy.stats import fisher_exact, mannwhitneyu
 
 
 @dataclass
@@ -31,7 +34,8 @@ class Args:
     regenerated: tyro.conf.Positional[str]
     """folder with the regenerated table1.csv and rescue.csv"""
     runs: tuple[str, str] | None = None
-    """the two runs folders (committed, regenerated): count the gridworld__* runs with the same eval.jsonl"""
+    """the two runs folders (committed, regenerated): per-seed tests of each cell, and the gridworld__* runs that
+    wrote the same eval.jsonl"""
     out: str | None = None
     """write the markdown here as well as printing it"""
 
@@ -44,14 +48,32 @@ def read(folder: str, name: str) -> list[dict]:
         return list(csv.DictReader(f))
 
 
-def table1_rows(committed: list[dict], regenerated: list[dict]) -> tuple[list[str], int]:
+def per_seed(runs_dir: str) -> dict[tuple[str, str, str], list[float]]:
+    """(phase, agent or "sum", method) -> the greedy test values of every gridworld__* run's summary.json."""
+    values: dict[tuple[str, str, str], list[float]] = {}
+    for path in sorted(Path(runs_dir).glob("gridworld__*/summary.json")):
+        summary = json.loads(path.read_text())
+        for phase in ("before", "after"):
+            test = summary[phase]
+            for agent, value in [*test["returns"].items(), ("sum", test["team_return"])]:
+                values.setdefault((phase, agent, summary["method"]), []).append(float(value))
+    if not values:
+        raise ValueError(f"no gridworld__*/summary.json under {runs_dir}")
+    return values
+
+
+def mann_whitney(a: list[float], b: list[float]) -> float:
+    if len(set(a) | set(b)) == 1:
+        return 1.0  # every seed of both the same value: no difference to test
+    return float(mannwhitneyu(a, b, alternative="two-sided").pvalue)
+
+
+def table1_rows(committed: list[dict], regenerated: list[dict], seeds=None) -> tuple[list[str], int, list[float]]:
     key = lambda r: (r["phase"], r["agent"], r["method"])  # noqa: E731
     new = {key(r): r for r in regenerated}
-    lines, inside = [], 0
-    lines += [
-        "| Phase | Agent | Method | Committed | Regenerated | Inside the committed interval |",
-        "|---|---|---|---|---|---|",
-    ]
+    lines, inside, ps = [], 0, []
+    header = "| Phase | Agent | Method | Committed | Regenerated | Inside the committed interval |"
+    lines += [header + (" Mann-Whitney p |" if seeds else ""), "|---|---|---|---|---|---|" + ("---|" if seeds else "")]
     for r in committed:
         n = new.get(key(r))
         if n is None:
@@ -60,22 +82,37 @@ def table1_rows(committed: list[dict], regenerated: list[dict]) -> tuple[list[st
         ok = abs(new_mean - mean) <= ci + 1e-9
         inside += ok
         row = f"| {r['phase']} | {r['agent']} | {r['method']} | {mean:.2f} ± {ci:.2f} | {new_mean:.2f} ± "
-        lines.append(row + f"{float(n['ci95_t']):.2f} | {'yes' if ok else '**no**'} |")
-    return lines, inside
+        row += f"{float(n['ci95_t']):.2f} | {'yes' if ok else '**no**'} |"
+        if seeds:
+            ps.append(mann_whitney(*(s[key(r)] for s in seeds)))
+            row += f" {ps[-1]:.2f} |"
+        lines.append(row)
+    return lines, inside, ps
 
 
-def rescue_rows(committed: list[dict], regenerated: list[dict]) -> list[str]:
+def first_rescues(runs: list[dict]) -> dict[str, list[float]]:
+    """Per method, each gridworld run's episodes to the first rescue (runs.csv; never: inf, the latest rank)."""
+    times: dict[str, list[float]] = {}
+    for r in runs:
+        if r["env_id"] == "gridworld":
+            value = float(r["first_rescue"])
+            times.setdefault(r["method"], []).append(value if value == value else float("inf"))
+    return times
+
+
+def rescue_rows(committed: list[dict], regenerated: list[dict], times: tuple[dict, dict]) -> list[str]:
     new = {r["method"]: r for r in regenerated}
-    lines = ["| Method | Rescued at the end | p | At the optimum (22) | p | First rescue: median |"]
-    lines.append("|---|---|---|---|---|---|")
+    header = "| Method | Rescued at the end | p | At the optimum (22) | p | First rescue: median | Mann-Whitney p |"
+    lines = [header, "|---|---|---|---|---|---|---|"]
     for r in committed:
         n, cells = new[r["method"]], []
         for column in ("rescued", "optimal"):
             a, b, na, nb = int(r[column]), int(n[column]), int(r["n"]), int(n["n"])
             p = fisher_exact([[a, na - a], [b, nb - b]])[1]
             cells += [f"{a}/{na} → {b}/{nb}", f"{p:.2f}"]
-        median = f"{float(r['first_rescue_median']):g} → {float(n['first_rescue_median']):g}"
-        lines.append(f"| {r['method']} | {' | '.join(cells)} | {median} |")
+        cells.append(f"{float(r['first_rescue_median']):g} → {float(n['first_rescue_median']):g}")
+        cells.append(f"{mann_whitney(times[0][r['method']], times[1][r['method']]):.2f}")
+        lines.append(f"| {r['method']} | {' | '.join(cells)} |")
     return lines
 
 
@@ -90,11 +127,23 @@ def same_logs(committed: str, regenerated: str) -> tuple[int, int]:
 
 
 def main(args: Args) -> None:
-    table, inside = table1_rows(read(args.committed, "table1.csv"), read(args.regenerated, "table1.csv"))
+    seeds = [per_seed(d) for d in args.runs] if args.runs else None
+    table, inside, ps = table1_rows(read(args.committed, "table1.csv"), read(args.regenerated, "table1.csv"), seeds)
     lines = [f"**Table I:** {inside} of {len(table) - 2} cells' regenerated means fall inside the committed 95% t"]
-    lines += ["interval over seeds.", "", *table, ""]
-    lines += ["**The rescue** (Fisher's exact test, two-sided, committed against regenerated):", ""]
-    lines += [*rescue_rows(read(args.committed, "rescue.csv"), read(args.regenerated, "rescue.csv")), ""]
+    lines += ["interval over seeds."]
+    if ps:
+        low = sum(p < 0.05 for p in ps)
+        lines[-1] += f" Per seed, the Mann-Whitney U test gives p < 0.05 in {low} of {len(ps)} cells (smallest p"
+        lines += [
+            f"{min(ps):.3f}; by chance alone about {0.05 * len(ps):.1f} of {len(ps)} would, were every cell a test)."
+        ]
+    lines += ["", *table, ""]
+    lines += [
+        "**The rescue**, committed → regenerated (two-sided tests: Fisher's exact for the counts, Mann-Whitney U for"
+    ]
+    lines += ["the episodes to the first rescue, a run that never rescued counted as the latest):", ""]
+    times = (first_rescues(read(args.committed, "runs.csv")), first_rescues(read(args.regenerated, "runs.csv")))
+    lines += [*rescue_rows(read(args.committed, "rescue.csv"), read(args.regenerated, "rescue.csv"), times), ""]
     if args.runs:
         same, total = same_logs(*args.runs)
         lines += [f"**Logs:** {same} of {total} runs wrote the committed eval.jsonl byte for byte.", ""]
