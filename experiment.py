@@ -140,13 +140,18 @@ def provenance(script: str) -> dict:
             out = subprocess.run(["git", "-C", folder, *command], capture_output=True, text=True, timeout=30)
             return out.stdout.strip() if out.returncode == 0 else None
 
-    folder, cpu = os.path.dirname(os.path.abspath(script)), ""
+    folder, info = os.path.dirname(os.path.abspath(script)), {}
     commit, dirty = git("rev-parse", "HEAD"), git("status", "--porcelain")
     with contextlib.suppress(OSError), open("/proc/cpuinfo") as f:
-        cpu = next((line.partition(":")[2].strip() for line in f if line.startswith("model name")), "")
+        for key, _, value in (line.partition(":") for line in f):
+            info.setdefault(key.strip(), value.strip())  # the first core's lines
+    cpu = info.get("model name", "")
+    # A model name such as "AMD EPYC" can cover several generations: family/model/stepping tell them apart
+    cpu_id = " ".join(f"{k} {info[k]}" for k in ("cpu family", "model", "stepping") if k in info) or None
     found = {d.name for d in importlib.metadata.distributions()}
     versions = {p: importlib.metadata.version(p) for p in PACKAGES if p in found}
     out = dict(git_commit=commit or None, git_dirty=bool(dirty) if commit else None, cpu=cpu or platform.processor())
+    out["cpu_id"] = cpu_id
     # The code paths the numbers went through: MKL's branch and ATen's vector width (docs/run-folder.md)
     numerics = {k: os.environ.get(k) for k in ("MKL_CBWR", "ATEN_CPU_CAPABILITY")}
     out["numerics"] = numerics | {"cpu_capability": torch.backends.cpu.get_cpu_capability()}

@@ -139,6 +139,7 @@ def test_a_finished_run_names_its_folder_records_provenance_and_drops_its_checkp
     assert prov["python"] == ".".join(map(str, sys.version_info[:3])) and prov["packages"]["torch"] == torch.__version__
     assert prov["git_commit"] is None or (len(prov["git_commit"]) == 40 and isinstance(prov["git_dirty"], bool))
     assert isinstance(prov["cpu"], str)  # the CPU model: another CPU rounds differently (docs/results.md)
+    assert prov["cpu_id"] is None or prov["cpu_id"].startswith("cpu family ")  # e.g. "cpu family 25 model 1 ..."
     assert prov["numerics"] == {"MKL_CBWR": None, "ATEN_CPU_CAPABILITY": None} | {
         "cpu_capability": torch.backends.cpu.get_cpu_capability()
     }
