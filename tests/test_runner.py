@@ -170,6 +170,11 @@ def test_protocol_presets(fake):
     assert [(j.after, j.wait_for) for j in ant if j.name == "ant__ca-mqf__3"] == [
         ("ant__mqf__3", "runs/ant__mqf__3/malfunction.pt")
     ]
+    # The seeds in the order given: a team wanted first (seed 6) goes before the others' runs
+    args = runner.Args(
+        protocol="ant", scripts_dir=str(fake), workdir=str(fake), seeds=[6, 4, 5], methods=["mqf", "ca-mqf"]
+    )
+    assert [j.name for j in runner.plan(args, [])] == [f"ant__{m}__{s}" for s in (6, 4, 5) for m in ("mqf", "ca-mqf")]
 
 
 def test_a_branch_starts_once_its_malfunction_checkpoint_exists(fake, capsys):

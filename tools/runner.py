@@ -51,7 +51,7 @@ class Args:
     """named protocol: gridworld = IDQN, VDN, CA-VDN x seeds 1-10 at the scripts' default budget;
     ant = IQF, MQF, CA-MQF, MADDPG x seeds 1-3 (pass a reduced budget after --)"""
     seeds: list[int] | None = None
-    """seeds to run (default: the protocol's, or 1 with --script)"""
+    """seeds to run (default: the protocol's, or 1 with --script); the ant protocol takes them in this order"""
     grid: list[str] = field(default_factory=list)
     """option grid entries "name=v1,v2" (run with --name v1, then --name v2); several entries multiply"""
     name_prefix: str | None = None
@@ -236,9 +236,13 @@ def plan(args: Args, extra: list[str]) -> list[Job]:
             raise ValueError("{seed} after -- differs by seed: run the gridworld protocol with --no-batch-seeds")
         return batch_jobs(jobs, seeds, Path(args.scripts_dir) / "gridworld_seeds.py")
     if args.protocol and PROTOCOLS[args.protocol].get("seed_major"):
+        # seeds in the order given (--seeds 6 4 5: seed 6's runs first), each seed's methods in the protocol's
         late, labels = PROTOCOLS[args.protocol]["late"], [m[0] for m in methods]
-        order = {j.name: (late.index(m[0]) + 1 if m[0] in late else 0, s, labels.index(m[0])) for j, (m, _, s) in zip(
-            jobs, itertools.product(methods, parse_grid(args.grid), seeds), strict=True)}  # fmt: skip
+        combos = zip(jobs, itertools.product(methods, parse_grid(args.grid), seeds), strict=True)
+        order = {
+            j.name: (late.index(m[0]) + 1 if m[0] in late else 0, seeds.index(s), labels.index(m[0]))
+            for j, (m, _, s) in combos
+        }
         jobs.sort(key=lambda j: order[j.name])
     return jobs
 
