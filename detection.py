@@ -90,8 +90,10 @@ class MoveDetector:
     def cells(self, obs_row) -> list[tuple[int, int]]:
         """The agents' (row, col) from an observation row (positions scaled to [0, 1], agents in order)."""
         scale = (max(self.n_rows - 1, 1), max(self.n_cols - 1, 1))
-        return [(round(float(obs_row[2 * i]) * scale[0]), round(float(obs_row[2 * i + 1]) * scale[1]))
-                for i in range(self.n_agents)]  # fmt: skip
+        return [
+            (round(float(obs_row[2 * i]) * scale[0]), round(float(obs_row[2 * i + 1]) * scale[1]))
+            for i in range(self.n_agents)
+        ]
 
     def step(self, obs, actions, next_obs) -> None:
         """One env step: obs and next_obs (n_agents, obs_dim) as the agents saw them, the actions they chose."""
@@ -133,9 +135,15 @@ class MoveDetector:
         self.stat, self.crossed_at, self.crossed_by = [0.0] * self.n_agents, None, None
 
     def state_dict(self) -> dict:
-        return {"stat": list(self.stat), "attempts": list(self.attempts), "failures": list(self.failures),
-                "steps": self.steps, "crossed_at": self.crossed_at, "crossed_by": self.crossed_by,
-                "ignored": list(self.ignored)}  # fmt: skip
+        return {
+            "stat": list(self.stat),
+            "attempts": list(self.attempts),
+            "failures": list(self.failures),
+            "steps": self.steps,
+            "crossed_at": self.crossed_at,
+            "crossed_by": self.crossed_by,
+            "ignored": list(self.ignored),
+        }
 
     def load_state_dict(self, state: dict) -> None:
         self.stat, self.attempts, self.failures = list(state["stat"]), list(state["attempts"]), list(state["failures"])
@@ -150,10 +158,19 @@ class DynamicsDetector:
     ("spread": the executed torque scatters around the chosen one); a crossing becomes the alarm once a refit on the
     steps after it confirms it. See the module docstring."""
 
-    def __init__(self, n_agents: int, threshold: float, slack: float = 0.5, ridge: float = 1e-2,
-                 confirm_steps: int | None = None, confirm_gain: float | None = None,
-                 confirm_spread: float | None = None, window_steps: int | None = None,
-                 window_spread: float | None = None, window_repeats: int | None = None):  # fmt: skip
+    def __init__(
+        self,
+        n_agents: int,
+        threshold: float,
+        slack: float = 0.5,
+        ridge: float = 1e-2,
+        confirm_steps: int | None = None,
+        confirm_gain: float | None = None,
+        confirm_spread: float | None = None,
+        window_steps: int | None = None,
+        window_spread: float | None = None,
+        window_repeats: int | None = None,
+    ):
         """confirm_* and window_*: None reads the module's CONFIRM_* and WINDOW_*; confirm_steps 0 makes every
         crossing an alarm at once, window_steps 0 turns the window test off, window_repeats 1 makes one window
         over window_spread the alarm."""
@@ -319,20 +336,33 @@ class DynamicsDetector:
     def restart(self) -> None:
         """Both statistics back to 0, no crossing and no candidate (after a rejected candidate; the offline
         probes, after each alarm they count)."""
-        self.stat, self.spread_stat, self.crossed_at, self.crossed_by = [0.0] * self.n_agents, [0.0] * self.n_agents, None, None  # fmt: skip
+        self.stat, self.spread_stat = [0.0] * self.n_agents, [0.0] * self.n_agents
+        self.crossed_at, self.crossed_by = None, None
         self.candidate, self.window = None, []  # a window flag stands: a rejected crossing says nothing of it
 
     def state_dict(self) -> dict:
         fitted = self.model is not None
-        return {"model": self.model.tolist() if fitted else None, "noise": self.noise.tolist() if fitted else None,
-                "mean": list(self.mean), "sd": list(self.sd), "stat": list(self.stat), "steps": self.steps,
-                "spread_mean": list(self.spread_mean), "spread_sd": list(self.spread_sd),
-                "spread_stat": list(self.spread_stat), "candidate": self.candidate, "rejected": self.rejected,
-                "window": [[part.tolist() for part in step] for step in self.window],
-                "confirmation": self.confirmation, "fitted_episode": self.fitted_episode,
-                "window_flag": self.window_flag,
-                "crossed_at": self.crossed_at, "crossed_by": self.crossed_by, "crossed_score": self.crossed_score,
-                "ignored": list(self.ignored)}  # fmt: skip
+        return {
+            "model": self.model.tolist() if fitted else None,
+            "noise": self.noise.tolist() if fitted else None,
+            "mean": list(self.mean),
+            "sd": list(self.sd),
+            "stat": list(self.stat),
+            "steps": self.steps,
+            "spread_mean": list(self.spread_mean),
+            "spread_sd": list(self.spread_sd),
+            "spread_stat": list(self.spread_stat),
+            "candidate": self.candidate,
+            "rejected": self.rejected,
+            "window": [[part.tolist() for part in step] for step in self.window],
+            "confirmation": self.confirmation,
+            "fitted_episode": self.fitted_episode,
+            "window_flag": self.window_flag,
+            "crossed_at": self.crossed_at,
+            "crossed_by": self.crossed_by,
+            "crossed_score": self.crossed_score,
+            "ignored": list(self.ignored),
+        }
 
     def load_state_dict(self, state: dict) -> None:
         fitted = state["model"] is not None
@@ -384,8 +414,16 @@ class ReturnDetector:
 class Detector:
     """What a script holds: both signals, and the one alarm (at an episode's end) that its mode listens to."""
 
-    def __init__(self, mode: str, agents: list[str], n_rows: int, n_cols: int, threshold: float,
-                 return_threshold: float, moves=None):  # fmt: skip
+    def __init__(
+        self,
+        mode: str,
+        agents: list[str],
+        n_rows: int,
+        n_cols: int,
+        threshold: float,
+        return_threshold: float,
+        moves=None,
+    ):
         """The grid-world's MoveDetector by default; the Ant scripts pass a DynamicsDetector as `moves`."""
         if mode not in DETECTIONS[1:]:
             raise ValueError(f"unknown detection {mode!r}; choose one of {', '.join(DETECTIONS)}")

@@ -223,8 +223,12 @@ class GridWorld(ParallelEnv):
             raise ValueError(f"actions must be integers in 0..{len(ACTION_NAMES) - 1}, got {list(actions)}")
         mode = self.malfunction_mode
         for m in self._failed:
-            acts[m] = IDLE if mode == "immobile" else REVERSED[acts[m]] if mode == "reversed" else int(
-                self.np_random.integers(len(ACTION_NAMES)))  # fmt: skip
+            if mode == "immobile":
+                acts[m] = IDLE
+            elif mode == "reversed":
+                acts[m] = REVERSED[acts[m]]
+            else:  # random: a uniform action, drawn from the env's own generator
+                acts[m] = int(self.np_random.integers(len(ACTION_NAMES)))
         pos, occupant, nxt = self._pos, self._occupant, self._next
 
         # Each mover proposes one claim (destination cell, mover, pushed agent or -1) using start-of-step cells.
@@ -424,8 +428,9 @@ def failed_agents(agent: str | Sequence[str] | None, known: Sequence[str]) -> li
     return agents
 
 
-def malfunction_schedule(agent: str, episode: int, later: Sequence[str], agents: Sequence[str],
-                         total_episodes: int) -> list[tuple[int, str | None]]:  # fmt: skip
+def malfunction_schedule(
+    agent: str, episode: int, later: Sequence[str], agents: Sequence[str], total_episodes: int
+) -> list[tuple[int, str | None]]:
     """The scripts' failures in time order, [(episode, agent), ...]: ``agent`` ('none': nobody) at
     ``episode``, then each ``AGENT@EPISODE`` of ``later`` (e.g. ``blue@12000``). Raises ValueError naming a
     bad item, an agent failing twice, episodes out of order, or a failure at or beyond ``total_episodes``."""
@@ -730,8 +735,9 @@ class MaMuJoCoTeam:
         self._paint_legs()
 
     # --- malfunction ----------------------------------------------------------------------------------
-    def set_malfunction(self, agent: str | Sequence[str] | None, mode: str = "zero", lock_angles=None,
-                        strength=None) -> None:  # fmt: skip
+    def set_malfunction(
+        self, agent: str | Sequence[str] | None, mode: str = "zero", lock_angles=None, strength=None
+    ) -> None:
         """Fail `agent`'s leg (a sequence: each of theirs, in the order they failed). zero: limp, zero torque;
         lock: zero torque and the joints held at their current angles (or at `lock_angles`, the legs' angles
         concatenated, to restore a checkpointed failure; a leg already locked keeps its angles); weak: its
