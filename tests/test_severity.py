@@ -96,3 +96,18 @@ def test_a_team_file_plays_the_same_episodes_as_its_malfunction_pt(team, tmp_pat
     )
     assert proc.returncode == 2 and proc.stderr.startswith("error: ") and proc.stderr.count("\n") == 1
     assert not (tmp_path / "again.pt").exists()
+
+
+def test_a_maddpg_team_file_keeps_its_actor(tmp_path):
+    """MADDPG's team acts with its actor: the team file keeps it, and plays the malfunction.pt's episodes."""
+    cmd = [sys.executable, str(ROOT / "maddpg.py"), *TINY, "--run-name", "m"]
+    subprocess.run(cmd, cwd=tmp_path, env=ENV, check=True, capture_output=True)
+    full, slim = tmp_path / "runs" / "m" / "malfunction.pt", tmp_path / "m.pt"
+    subprocess.run([sys.executable, str(ROOT / "tools" / "team.py"), str(full), str(slim)], env=ENV, check=True)
+    assert set(torch.load(slim, weights_only=True)["nets"]) == {"actor"}
+    torch.set_num_threads(1)
+    played = []
+    for path in (full, slim):
+        policy, args, env, _ = severity.load_team(str(path))
+        played.append(severity.play(env, policy, args.seed, 2))
+    assert played[0] == played[1]
