@@ -238,12 +238,9 @@ def plan(args: Args, extra: list[str]) -> list[Job]:
     if args.protocol and PROTOCOLS[args.protocol].get("seed_major"):
         # seeds in the order given (--seeds 6 4 5: seed 6's runs first), each seed's methods in the protocol's
         late, labels = PROTOCOLS[args.protocol]["late"], [m[0] for m in methods]
-        combos = zip(jobs, itertools.product(methods, parse_grid(args.grid), seeds), strict=True)
-        order = {
-            j.name: (late.index(m[0]) + 1 if m[0] in late else 0, seeds.index(s), labels.index(m[0]))
-            for j, (m, _, s) in combos
-        }
-        jobs.sort(key=lambda j: order[j.name])
+        combos = itertools.product(methods, parse_grid(args.grid), seeds)  # the order the jobs were made in
+        keys = [(late.index(m) + 1 if m in late else 0, seeds.index(s), labels.index(m)) for (m, *_), _, s in combos]
+        jobs = [job for _, job in sorted(zip(keys, jobs, strict=True), key=lambda pair: pair[0])]
     return jobs
 
 
