@@ -83,3 +83,16 @@ def test_per_seed_tests_and_identical_logs_come_from_the_runs(tmp_path):
 def test_a_folder_without_the_tables_is_a_one_line_error(tmp_path):
     proc = subprocess.run([*TOOL, str(tmp_path), str(tmp_path)], capture_output=True, text=True)
     assert proc.returncode == 2 and proc.stderr.startswith("error: no table1.csv") and proc.stderr.count("\n") == 1
+
+
+def test_a_summary_that_is_not_a_grid_world_one_is_a_one_line_error(tmp_path):
+    report = write(tmp_path / "report", [("after", "sum", "VDN", 20.9, 2.49)], [("VDN", 10, 10, 9, 7050)], [7050])
+    run = tmp_path / "runs" / "gridworld__vdn__1"
+    run.mkdir(parents=True)
+    (run / "summary.json").write_text('{"method": "VDN"}')
+    proc = subprocess.run(
+        [*TOOL, report, report, "--runs", str(tmp_path / "runs"), str(tmp_path / "runs")],
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "is not a grid-world summary.json" in proc.stderr

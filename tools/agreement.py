@@ -30,9 +30,9 @@ from scipy.stats import fisher_exact, mannwhitneyu
 @dataclass
 class Args:
     committed: tyro.conf.Positional[str]
-    """folder with the committed table1.csv and rescue.csv (tools/report.py's output)"""
+    """folder with the committed table1.csv, rescue.csv and runs.csv (tools/report.py's output)"""
     regenerated: tyro.conf.Positional[str]
-    """folder with the regenerated table1.csv and rescue.csv"""
+    """folder with the regenerated table1.csv, rescue.csv and runs.csv"""
     runs: tuple[str, str] | None = None
     """the two runs folders (committed, regenerated): per-seed tests of each cell, and the gridworld__* runs that
     wrote the same eval.jsonl"""
@@ -52,11 +52,14 @@ def per_seed(runs_dir: str) -> dict[tuple[str, str, str], list[float]]:
     """(phase, agent or "sum", method) -> the greedy test values of every gridworld__* run's summary.json."""
     values: dict[tuple[str, str, str], list[float]] = {}
     for path in sorted(Path(runs_dir).glob("gridworld__*/summary.json")):
-        summary = json.loads(path.read_text())
-        for phase in ("before", "after"):
-            test = summary[phase]
-            for agent, value in [*test["returns"].items(), ("sum", test["team_return"])]:
-                values.setdefault((phase, agent, summary["method"]), []).append(float(value))
+        try:
+            summary = json.loads(path.read_text())
+            for phase in ("before", "after"):
+                test = summary[phase]
+                for agent, value in [*test["returns"].items(), ("sum", test["team_return"])]:
+                    values.setdefault((phase, agent, summary["method"]), []).append(float(value))
+        except (ValueError, KeyError, TypeError, AttributeError) as e:
+            raise ValueError(f"{path} is not a grid-world summary.json ({type(e).__name__}: {e})") from None
     if not values:
         raise ValueError(f"no gridworld__*/summary.json under {runs_dir}")
     return values
@@ -105,6 +108,8 @@ def rescue_rows(committed: list[dict], regenerated: list[dict], times: tuple[dic
     header = "| Method | Rescued at the end | p | At the optimum (22) | p | First rescue: median | Mann-Whitney p |"
     lines = [header, "|---|---|---|---|---|---|---|"]
     for r in committed:
+        if r["method"] not in new or r["method"] not in times[0] or r["method"] not in times[1]:
+            raise ValueError(f"{r['method']} is missing from the regenerated rescue.csv or one of the runs.csv")
         n, cells = new[r["method"]], []
         for column in ("rescued", "optimal"):
             a, b, na, nb = int(r[column]), int(n[column]), int(r["n"]), int(n["n"])
