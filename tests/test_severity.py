@@ -63,6 +63,23 @@ def test_the_map_covers_every_mode_leg_and_pair_and_pools_over_teams(team, tmp_p
     assert (out / "fig_severity.png").stat().st_size > 0
 
 
+def test_a_team_measured_before_is_read_back_and_writes_the_same_map(team, tmp_path):
+    """The cache in <out-dir>/teams/: the same team file with the same options is not played again, and the
+    map it writes is byte-identical; other --episodes measure it afresh."""
+    out = tmp_path / "sev"
+    cmd = [sys.executable, str(ROOT / "tools" / "severity.py"), str(team), "--episodes", "2", "--out-dir", str(out)]
+    first = subprocess.run(cmd, env=ENV, capture_output=True, text=True, check=True)
+    assert "read back" not in first.stdout and len(list((out / "teams").glob("*.json"))) == 1
+    names = ["severity.md", "severity.csv", "severity.jsonl"]
+    written = {n: (out / n).read_bytes() for n in names}
+    again = subprocess.run(cmd, env=ENV, capture_output=True, text=True, check=True)
+    assert "read back" in again.stdout and "m lost" not in again.stdout  # nothing played
+    assert {n: (out / n).read_bytes() for n in names} == written
+    other = subprocess.run([*cmd, "--episodes", "3"], env=ENV, capture_output=True, text=True, check=True)
+    assert "read back" not in other.stdout
+    assert all(len(json.loads(line)["distance"]) == 3 for line in open(out / "severity.jsonl"))
+
+
 def test_a_file_that_is_not_a_malfunction_pt_is_a_one_line_error(tmp_path):
     bad = tmp_path / "x.pt"
     bad.write_text("not a checkpoint")

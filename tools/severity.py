@@ -15,13 +15,16 @@ less), and the share of episodes that end upside down. "Lost" is healthy minus f
 with a Student-t 95% CI over the episodes: it describes that team only. The pooled rows give the mean over
 teams with a t CI over the teams (seeds), and each team's value. A locked leg is held at the angles it had
 at the branch point (the malfunction.pt's joint angles), as a branch of that team would hold it.
-Writes severity.md, severity.csv, severity.jsonl (per-episode values) and fig_severity.png.
+Writes severity.md, severity.csv, severity.jsonl (per-episode values) and fig_severity.png. Each team's
+measurement is kept in <out-dir>/teams/ under the file's SHA-256, so a team added later, or a run cut off
+after some teams, measures only the teams not yet measured with the same --episodes and --pair-modes.
 """
 
 from __future__ import annotations
 
 import csv
 import dataclasses
+import hashlib
 import io
 import itertools
 import json
@@ -150,11 +153,34 @@ def measure(path: str, episodes: int, pair_modes: list[str], raw) -> list[dict]:
     return rows
 
 
+def sha256(path: str) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
 def measure_team(job: tuple) -> tuple[list[dict], str]:
-    """measure() in a worker process: its rows and its per-episode lines."""
+    """measure() in a worker process, or its earlier result read back from the cache: its rows and its
+    per-episode lines. The cache key is the team file's content, --episodes and --pair-modes."""
+    path, episodes, pair_modes, cache_dir = job
+    key = {"sha256": sha256(path), "episodes": episodes, "pair_modes": list(pair_modes)}
+    cached = Path(cache_dir) / f"{key['sha256'][:16]}.json"
+    if cached.is_file():
+        saved = json.loads(cached.read_text())
+        if {k: saved.get(k) for k in key} == key:
+            rows = [r | {"team": path} for r in saved["rows"]]
+            print(f"{path}: measured before ({cached}), read back", flush=True)
+            return rows, "".join(json.dumps({"team": path} | r) + "\n" for r in saved["raw"])
     torch.set_num_threads(1)
     raw = io.StringIO()
-    return measure(*job, raw), raw.getvalue()
+    rows = measure(path, episodes, pair_modes, raw)
+    per_episode = [{k: v for k, v in json.loads(line).items() if k != "team"} for line in raw.getvalue().splitlines()]
+    tmp = cached.with_suffix(".tmp")
+    tmp.write_text(json.dumps(key | {"team": path, "rows": rows, "raw": per_episode}))
+    os.replace(tmp, cached)  # whole or absent: a run cut off mid-team leaves no half result
+    return rows, raw.getvalue()
 
 
 def pooled(rows: list[dict]) -> list[dict]:
@@ -250,8 +276,8 @@ def main(args: Args) -> None:
             raise ValueError(f"no file at {path}")
         load_team(path)
     out = Path(args.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    jobs = [(path, args.episodes, args.pair_modes) for path in args.checkpoints]
+    (out / "teams").mkdir(parents=True, exist_ok=True)
+    jobs = [(path, args.episodes, args.pair_modes, str(out / "teams")) for path in args.checkpoints]
     if args.workers > 1:
         with multiprocessing.get_context("spawn").Pool(min(args.workers, len(jobs))) as workers:
             results = workers.map(measure_team, jobs)  # in the order of the checkpoints
