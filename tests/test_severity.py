@@ -75,6 +75,8 @@ def test_a_team_measured_before_is_read_back_and_writes_the_same_map(team, tmp_p
     again = subprocess.run(cmd, env=ENV, capture_output=True, text=True, check=True)
     assert "read back" in again.stdout and "m lost" not in again.stdout  # nothing played
     assert {n: (out / n).read_bytes() for n in names} == written
+    team_record = json.loads((out / "provenance.json").read_text())["teams"][0]
+    assert len(team_record["sha256"]) == 64 and "git_commit" in team_record["measured_with"]
     other = subprocess.run([*cmd, "--episodes", "3"], env=ENV, capture_output=True, text=True, check=True)
     assert "read back" not in other.stdout
     assert all(len(json.loads(line)["distance"]) == 3 for line in open(out / "severity.jsonl"))

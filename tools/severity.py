@@ -15,7 +15,8 @@ less), and the share of episodes that end upside down. "Lost" is healthy minus f
 with a Student-t 95% CI over the episodes: it describes that team only. The pooled rows give the mean over
 teams with a t CI over the teams (seeds), and each team's value. A locked leg is held at the angles it had
 at the branch point (the malfunction.pt's joint angles), as a branch of that team would hold it.
-Writes severity.md, severity.csv, severity.jsonl (per-episode values) and fig_severity.png. Each team's
+Writes severity.md, severity.csv, severity.jsonl (per-episode values), fig_severity.png and provenance.json
+(per team: the file's SHA-256 and the commit and CPU that measured it). Each team's
 measurement is kept in <out-dir>/teams/ under the file's SHA-256, so a team added later, or a run cut off
 after some teams, measures only the teams not yet measured with the same --episodes and --pair-modes.
 """
@@ -43,6 +44,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from report_stats import mean_ci, wilson  # noqa: E402
 
 import envs  # noqa: E402
+import experiment  # noqa: E402
 import iqf_mqf_ca  # noqa: E402
 import maddpg  # noqa: E402
 
@@ -178,7 +180,8 @@ def measure_team(job: tuple) -> tuple[list[dict], str]:
     rows = measure(path, episodes, pair_modes, raw)
     per_episode = [{k: v for k, v in json.loads(line).items() if k != "team"} for line in raw.getvalue().splitlines()]
     tmp = cached.with_suffix(".tmp")
-    tmp.write_text(json.dumps(key | {"team": path, "rows": rows, "raw": per_episode}))
+    measured_with = experiment.provenance(__file__)  # the commit and the CPU that played the episodes
+    tmp.write_text(json.dumps(key | {"team": path, "measured_with": measured_with, "rows": rows, "raw": per_episode}))
     os.replace(tmp, cached)  # whole or absent: a run cut off mid-team leaves no half result
     return rows, raw.getvalue()
 
@@ -284,11 +287,17 @@ def main(args: Args) -> None:
     else:
         results = [measure_team(job) for job in jobs]
     rows = [row for team_rows, _ in results for row in team_rows]
+    teams = []
+    for path in args.checkpoints:
+        saved = json.loads((out / "teams" / f"{sha256(path)[:16]}.json").read_text())
+        teams.append({"team": path, "sha256": saved["sha256"], "measured_with": saved.get("measured_with")})
+    options = {"episodes": args.episodes, "pair_modes": args.pair_modes}
+    (out / "provenance.json").write_text(json.dumps({"options": options, "teams": teams}, indent=1) + "\n")
     (out / "severity.jsonl").write_text("".join(lines for _, lines in results))
     pool = pooled(rows)
     write(rows, pool, out)
     figure(pool, out)
-    print(f"wrote {out}/severity.md, severity.csv, severity.jsonl, fig_severity.png")
+    print(f"wrote {out}/severity.md, severity.csv, severity.jsonl, fig_severity.png, provenance.json")
 
 
 if __name__ == "__main__":
