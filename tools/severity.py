@@ -193,7 +193,7 @@ def pooled(rows: list[dict]) -> list[dict]:
     for failure, legs in keys:
         group = [r for r in rows if (r["failure"], r["legs"]) == (failure, legs)]
         row = {"failure": failure, "legs": legs, "teams": len(group), "seeds": [r["seed"] for r in group]}
-        for key in ("distance_lost", "team_return_lost", "ctrl_lost", "upside_down"):
+        for key in ("distance_lost", "team_return_lost", "ctrl_lost", "upside_down", "upside_down_healthy"):
             values = [r[key] for r in group]
             mean, half, _ = mean_ci(values)
             row |= {key: float(mean), f"{key}_half": float(half), f"{key}_per_seed": values}
@@ -219,9 +219,11 @@ def write(rows: list[dict], pool: list[dict], out: Path) -> None:
         f"Teams (seeds): {', '.join(map(str, seeds))}; {episodes} greedy test episodes per team and failure, paired",
         "with the same episodes healthy. Pooled: the mean over the teams ± a t 95% CI over them (per-seed values in",
         "brackets). Lost = healthy − failed; the control-cost part is the change of the (negative) control reward.",
+        "Upside down: the share of the failed episodes that end with the torso upside down (the episode stops there,",
+        "with a −100 penalty), beside the same episodes healthy.",
         "",
     ]
-    lines += ["| failure | legs | distance lost (m) | return lost | of which control cost | upside down |"]
+    lines += ["| failure | legs | distance lost (m) | return lost | of which control cost | upside down (healthy) |"]
     lines += ["|---|---|---|---|---|---|"]
     for r in sorted(pool, key=lambda r: -r["distance_lost"]):
         per_seed = ", ".join(f"{v:.2f}" for v in r["distance_lost_per_seed"])
@@ -230,10 +232,10 @@ def write(rows: list[dict], pool: list[dict], out: Path) -> None:
             fmt(r["team_return_lost"], r["team_return_lost_half"], 1),
             fmt(r["ctrl_lost"], r["ctrl_lost_half"], 1),
         ]
-        cells += [fmt(r["upside_down"], r["upside_down_half"])]
+        cells += [f"{fmt(r['upside_down'], r['upside_down_half'])} ({r['upside_down_healthy']:.2f})"]
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", "Per team (t 95% CI over its episodes; upside down: Wilson 95%):", ""]
-    lines += ["| seed | failure | legs | distance healthy → failed (m) | lost | return lost | upside down |"]
+    lines += ["| seed | failure | legs | distance healthy → failed (m) | lost | return lost | upside down (healthy) |"]
     lines += ["|---|---|---|---|---|---|---|"]
     for r in rows:
         lo, hi = r["upside_down_ci"]
@@ -242,27 +244,44 @@ def write(rows: list[dict], pool: list[dict], out: Path) -> None:
             fmt(r["distance_lost"], r["distance_lost_half"]),
             fmt(r["team_return_lost"], r["team_return_lost_half"], 1),
         ]
-        cells += [f"{r['upside_down']:.2f} [{lo:.2f}, {hi:.2f}]"]
+        cells += [f"{r['upside_down']:.2f} [{lo:.2f}, {hi:.2f}] ({r['upside_down_healthy']:.2f})"]
         lines.append("| " + " | ".join(cells) + " |")
     (out / "severity.md").write_text("\n".join(lines) + "\n")
 
 
 def figure(pool: list[dict], out: Path) -> None:
+    """Three panels, the failures ranked by distance lost: distance lost, return lost (and its control-cost part),
+    the share ending upside down (and the healthy share); bars the mean over teams, whiskers its t 95% CI (none
+    with one team), dots each team."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     pool = sorted(pool, key=lambda r: -r["distance_lost"])
-    fig, ax = plt.subplots(figsize=(10, max(4, 0.22 * len(pool))))
     y = np.arange(len(pool))
-    ax.barh(y, [r["distance_lost"] for r in pool], color="#bbbbbb")
-    for i, r in enumerate(pool):
-        ax.plot(r["distance_lost_per_seed"], [i] * len(r["distance_lost_per_seed"]), "k.", ms=4)
-    ax.set_yticks(y, [f"{r['failure']} · {r['legs']}" for r in pool], fontsize=7)
-    ax.invert_yaxis()
-    ax.axvline(0, color="k", lw=0.8)
-    ax.set_xlabel("distance lost at the episode's end (m): healthy − failed; bar: mean over teams, dots: each team")
+    fig, axes = plt.subplots(1, 3, figsize=(15, max(4, 0.22 * len(pool))), sharey=True)
+    panels = [
+        ("distance_lost", None, "distance lost (m): healthy − failed"),
+        ("team_return_lost", "ctrl_lost", "return lost per episode (hatched: its control-cost part)"),
+        ("upside_down", "upside_down_healthy", "share ending upside down (open: the same episodes healthy)"),
+    ]
+    for ax, (key, second, label) in zip(axes, panels, strict=True):
+        means, halves = [r[key] for r in pool], [r[f"{key}_half"] for r in pool]
+        ax.barh(y, means, xerr=np.nan_to_num(halves), color="#bbbbbb", ecolor="#555555", capsize=2)
+        for i, r in enumerate(pool):
+            ax.plot(r[f"{key}_per_seed"], [i] * len(r[f"{key}_per_seed"]), "k.", ms=4)
+        if second == "ctrl_lost":
+            ax.barh(y, [r[second] for r in pool], height=0.4, fill=False, hatch="///", edgecolor="#333333")
+        elif second:
+            ax.plot([r[second] for r in pool], y, "o", mfc="none", mec="#cc4444", ms=4)
+            ax.set_xlim(-0.02, 1.02)  # a share: a t CI over few teams can reach past [0, 1]
+        ax.axvline(0, color="k", lw=0.8)
+        ax.set_xlabel(label, fontsize=8)
+    axes[0].set_yticks(y, [f"{r['failure']} · {r['legs']}" for r in pool], fontsize=7)
+    axes[0].invert_yaxis()
+    teams = ", ".join(map(str, pool[0]["seeds"]))
+    fig.suptitle(f"What each leg failure costs a trained Ant team, no retraining (teams: seeds {teams})", fontsize=10)
     fig.tight_layout()
     fig.savefig(out / "fig_severity.png", dpi=120)
 
