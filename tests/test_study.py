@@ -17,12 +17,13 @@ import study  # noqa: E402
 GRAPH2 = "all|self,agent_1>agent_1:0,agent_1>agent_0:0.3333333333"
 
 
-def write_run(runs: Path, name: str, method: str, seed: int, after: list[float], graph="drop_malfunctioning"):
+def write_run(runs: Path, name: str, method: str, seed: int, after: list[float], graph="drop_malfunctioning", later=()):
     """Evals every 100 episodes: 5 before the failure at episode 500 at 10 m, then `after`."""
     folder = runs / name
     folder.mkdir(parents=True)
     config = {"method": method, "seed": seed, "relational_graph": graph, "malfunction_episode": 500}
     config |= {"malfunction_agent": "agent_2", "malfunction_mode": "lock", "malfunction_strength": None}
+    config |= {"later_malfunctions": list(later)}
     (folder / "config.json").write_text(json.dumps(config | {"env_id": "Ant-4x2"}))
     distances = [10.0] * 5 + after
     rows = [{"kind": "eval", "episode": 100 * (k + 1), "origin_distance": d} for k, d in enumerate(distances)]
@@ -84,6 +85,17 @@ def test_the_study_pairs_each_ca_variant_with_mqf_seed_by_seed(tmp_path):
     assert pair["regain_diff"] == [-math.inf] * 3  # CA regains, MQF never
     table = (out / "study.md").read_text()
     assert "CA-MQF [healthy-legs]" in table and "never" in table
+
+
+def test_a_second_leg_failing_later_is_another_failure(tmp_path):
+    runs = tmp_path / "runs"
+    write_run(runs, "one__mqf__1", "MQF", 1, [4.0] * 6)
+    write_run(runs, "two__mqf__1", "MQF", 1, [2.0] * 6, later=["agent_3@501"])
+    rows = study.load(study.Args(runs_dir=str(runs), include=["*"]))
+    assert {r["run"]: r["failure"] for r in rows} == {
+        "one__mqf__1": "lock agent_2",
+        "two__mqf__1": "lock agent_2 + agent_3@501",
+    }
 
 
 def test_no_matching_run_is_a_one_line_error(tmp_path):

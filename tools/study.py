@@ -4,7 +4,8 @@ seed by seed and pooled, with paired tests across seeds.
     python tools/study.py --runs-dir runs --include "study__*" --out-dir results/ant_study
     python tools/study.py --runs-dir runs --graph-name "all|self,agent_1>agent_1:0,...=healthy-legs"
 
-A run is grouped by its failure (config.json's malfunction agent, mode and strength), its method (MQF, CA-MQF;
+A run is grouped by its failure (config.json's malfunction agent, mode and strength, and its later
+malfunctions: "lock agent_0 + agent_3@8001" is a second leg failing one episode later), its method (MQF, CA-MQF;
 a CA-MQF graph other than drop_malfunctioning gets its --graph-name label, else the graph text) and its seed.
 From its greedy "eval" rows (origin_distance):
 
@@ -93,7 +94,8 @@ def load(args: Args) -> list[dict]:
         except ValueError as e:  # a run still before its failure, say
             print(f"skipped {folder.name}: {e}", file=sys.stderr)
             continue
-        labelled = {"run": folder.name, "failure": f"{failure} {config['malfunction_agent']}", "method": method}
+        legs = " + ".join([config["malfunction_agent"], *config.get("later_malfunctions", [])])
+        labelled = {"run": folder.name, "failure": f"{failure} {legs}", "method": method}
         out.append(labelled | {"seed": config["seed"]} | metrics)
     return out
 
