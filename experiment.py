@@ -272,7 +272,10 @@ class Run:
             raise ValueError(f"{self.dir} already holds a run (continue it with --resume, or use another --run-name)")
         elif getattr(args, "branch_from", None):  # the pre-malfunction training of another run, then this command
             may_change = SHELL_OPTIONS | BRANCHABLE | set(branchable)
-            self.saved, args = self.load(args.branch_from, args, given, may_change, ("joint_angles",))
+            # --resume and --run-name describe this command, not the source's: a source resumed before its
+            # malfunction saved resume=True, and a branch that kept it would write no config.json
+            this_command = given | {"resume", "run_name"}
+            self.saved, args = self.load(args.branch_from, args, this_command, may_change, ("joint_angles",))
             self.branched, self.source_dir = True, os.path.dirname(args.branch_from)
         if self.saved:
             with open(os.path.join(self.source_dir, "eval.jsonl")) as f:

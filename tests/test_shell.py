@@ -20,6 +20,7 @@ import sys
 import traceback
 
 import pytest
+import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -182,6 +183,28 @@ def test_a_run_name_that_is_not_a_plain_folder_name_is_refused_and_writes_nothin
 
 
 # --- 4. --branch-from a model.pt ----------------------------------------------------------------------------
+def test_a_branch_of_a_source_resumed_before_its_malfunction_writes_its_config(finished, tmp_path):
+    """A source run resumed before its malfunction saved resume=True in its malfunction.pt; the branch is a fresh
+    run all the same: it writes config.json with its provenance, under its own name, and its log is unchanged."""
+    source = copy_runs(finished, "iqf_mqf_ca.py", tmp_path)
+    code, _, err = run_script(
+        "iqf_mqf_ca.py", tmp_path, "--algo", "ca-mqf", "--run-name", "b1", "--branch-from", "runs/src/malfunction.pt"
+    )
+    assert code == 0, err[-3000:]
+    ckpt = torch.load(source / "malfunction.pt", weights_only=True)
+    ckpt["args"] = ckpt["args"] | {"resume": True, "run_name": "src"}  # as a resumed source's process saves them
+    torch.save(ckpt, source / "malfunction.pt")
+    code, _, err = run_script(
+        "iqf_mqf_ca.py", tmp_path, "--algo", "ca-mqf", "--run-name", "b2", "--branch-from", "runs/src/malfunction.pt"
+    )
+    assert code == 0, err[-3000:]
+    config = json.loads((tmp_path / "runs" / "b2" / "config.json").read_text())
+    assert config["run_name"] == "b2" and config["resume"] is False and "git_commit" in config["provenance"]
+    assert (tmp_path / "runs" / "b2" / "eval.jsonl").read_bytes() == (
+        tmp_path / "runs" / "b1" / "eval.jsonl"
+    ).read_bytes()
+
+
 @pytest.mark.parametrize("script", ANT)
 def test_a_branch_from_a_model_pt_is_a_one_line_error(finished, tmp_path, script):
     """Fault 4: `--branch-from runs/X/model.pt` (a greedy policy written by --save-model, not a malfunction.pt)
