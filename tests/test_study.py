@@ -85,6 +85,7 @@ def test_the_study_pairs_each_ca_variant_with_mqf_seed_by_seed(tmp_path):
     assert pair["regain_diff"] == [-math.inf] * 3  # CA regains, MQF never
     table = (out / "study.md").read_text()
     assert "CA-MQF [healthy-legs]" in table and "never" in table
+    assert "_curve" not in open(out / "study.csv").readline() and (out / "fig_study.png").stat().st_size > 0
 
 
 def test_a_second_leg_failing_later_is_another_failure(tmp_path):

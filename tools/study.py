@@ -18,7 +18,8 @@ Pooled rows give the mean over seeds with a Student-t 95% CI and each seed's val
 evaluations would describe that seed only), and the median regain time over seeds (censored: a seed that never
 regains counts as the latest). Paired: each CA variant minus MQF on the same seed and failure, with a two-sided
 sign test (ties dropped; two censored times tie, one censored is the later) and, for the final distance, a
-Wilcoxon signed-rank test. Writes study.md and study.csv.
+Wilcoxon signed-rank test. Writes study.md, study.csv and fig_study.png (each failure's eval distances after it:
+a thin line per run, a thick one the mean over the seeds).
 """
 
 from __future__ import annotations
@@ -51,7 +52,7 @@ class Args:
     graph_name: list[str] = field(default_factory=list)
     """short labels for CA-MQF graphs, GRAPH=LABEL (the text before the last '=')"""
     out_dir: str = "results/ant_study"
-    """folder for study.md and study.csv"""
+    """folder for study.md, study.csv and fig_study.png"""
 
 
 def run_metrics(rows: list[dict], failed_at: int) -> dict:
@@ -96,7 +97,12 @@ def load(args: Args) -> list[dict]:
             continue
         legs = " + ".join([config["malfunction_agent"], *config.get("later_malfunctions", [])])
         labelled = {"run": folder.name, "failure": f"{failure} {legs}", "method": method}
-        out.append(labelled | {"seed": config["seed"]} | metrics)
+        curve = [
+            (r["episode"] - config["malfunction_episode"], r["origin_distance"])
+            for r in rows
+            if r.get("kind") == "eval"
+        ]
+        out.append(labelled | {"seed": config["seed"]} | metrics | {"_curve": curve})  # "_": not a column
     return out
 
 
@@ -156,7 +162,7 @@ def episodes(t: float) -> str:
 def write(runs: list[dict], summary: list[dict], pairs: list[dict], out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "study.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(runs[0]))
+        writer = csv.DictWriter(f, fieldnames=[k for k in runs[0] if not k.startswith("_")], extrasaction="ignore")
         writer.writeheader()
         writer.writerows(runs)
     lines = ["# The Ant study: MQF and CA-MQF after the same failures of the same trained teams", ""]
@@ -191,13 +197,45 @@ def write(runs: list[dict], summary: list[dict], pairs: list[dict], out: Path) -
     (out / "study.md").write_text("\n".join(lines) + "\n")
 
 
+def figure(runs: list[dict], out: Path) -> None:
+    """A panel per failure: eval distance against episodes since the failure, from 1000 before it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    failures = sorted({r["failure"] for r in runs})
+    methods = sorted({r["method"] for r in runs}, key=lambda m: (m != "MQF", m))
+    colours = dict(zip(methods, ["#666666", "#1f77b4", "#d62728", "#2ca02c", "#9467bd"], strict=False))
+    fig, axes = plt.subplots(1, len(failures), figsize=(6 * len(failures), 4), sharey=True, squeeze=False)
+    for ax, failure in zip(axes[0], failures, strict=True):
+        for method in methods:
+            group = [r for r in runs if r["failure"] == failure and r["method"] == method]
+            if not group:
+                continue
+            curves = [dict((e, d) for e, d in r["_curve"] if e >= -1000) for r in group]
+            for c in curves:
+                ax.plot(list(c), list(c.values()), color=colours.get(method, "k"), lw=0.6, alpha=0.5)
+            common = sorted(set.intersection(*(set(c) for c in curves)))
+            mean = [float(np.mean([c[e] for c in curves])) for e in common]
+            ax.plot(common, mean, color=colours.get(method, "k"), lw=2, label=f"{method} ({len(group)} seeds)")
+        ax.axvline(0, color="k", lw=0.8, ls=":")
+        ax.set_title(failure, fontsize=9)
+        ax.set_xlabel("episodes since the failure")
+        ax.legend(fontsize=7)
+    axes[0][0].set_ylabel("greedy eval distance from the origin (m)")
+    fig.tight_layout()
+    fig.savefig(out / "fig_study.png", dpi=120)
+
+
 def main(args: Args) -> None:
     runs = load(args)
     if not runs:
         raise ValueError(f"no Ant run with eval rows in {args.runs_dir} matches {args.include}")
     summary, pairs = pooled(runs)
     write(runs, summary, pairs, Path(args.out_dir))
-    print(f"wrote {args.out_dir}/study.md and study.csv ({len(runs)} runs)")
+    figure(runs, Path(args.out_dir))
+    print(f"wrote {args.out_dir}/study.md, study.csv and fig_study.png ({len(runs)} runs)")
 
 
 if __name__ == "__main__":
