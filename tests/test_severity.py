@@ -77,6 +77,10 @@ def test_a_team_measured_before_is_read_back_and_writes_the_same_map(team, tmp_p
     assert {n: (out / n).read_bytes() for n in names} == written
     team_record = json.loads((out / "provenance.json").read_text())["teams"][0]
     assert len(team_record["sha256"]) == 64 and "git_commit" in team_record["measured_with"]
+    (cache,) = (out / "teams").glob("*.json")
+    cache.write_text("{not json")  # a damaged cache is measured afresh, not an error
+    damaged = subprocess.run(cmd, env=ENV, capture_output=True, text=True, check=True)
+    assert "read back" not in damaged.stdout and (out / "severity.csv").read_bytes() == written["severity.csv"]
     other = subprocess.run([*cmd, "--episodes", "3"], env=ENV, capture_output=True, text=True, check=True)
     assert "read back" not in other.stdout
     assert all(len(json.loads(line)["distance"]) == 3 for line in open(out / "severity.jsonl"))

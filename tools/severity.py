@@ -169,12 +169,15 @@ def measure_team(job: tuple) -> tuple[list[dict], str]:
     path, episodes, pair_modes, cache_dir = job
     key = {"sha256": sha256(path), "episodes": episodes, "pair_modes": list(pair_modes)}
     cached = Path(cache_dir) / f"{key['sha256'][:16]}.json"
-    if cached.is_file():
+    try:
         saved = json.loads(cached.read_text())
         if {k: saved.get(k) for k in key} == key:
             rows = [r | {"team": path} for r in saved["rows"]]
+            lines = "".join(json.dumps({"team": path} | r) + "\n" for r in saved["raw"])
             print(f"{path}: measured before ({cached}), read back", flush=True)
-            return rows, "".join(json.dumps({"team": path} | r) + "\n" for r in saved["raw"])
+            return rows, lines
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        pass  # no cache, or one that cannot be read as such: measure the team (and write the cache anew)
     torch.set_num_threads(1)
     raw = io.StringIO()
     rows = measure(path, episodes, pair_modes, raw)
