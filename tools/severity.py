@@ -163,9 +163,9 @@ def sha256(path: str) -> str:
     return digest.hexdigest()
 
 
-def measure_team(job: tuple) -> tuple[list[dict], str]:
-    """measure() in a worker process, or its earlier result read back from the cache: its rows and its
-    per-episode lines. The cache key is the team file's content, --episodes and --pair-modes."""
+def measure_team(job: tuple) -> tuple[list[dict], str, dict]:
+    """measure() in a worker process, or its earlier result read back from the cache: its rows, its per-episode
+    lines and its provenance record. The cache key is the team file's content, --episodes and --pair-modes."""
     path, episodes, pair_modes, cache_dir = job
     key = {"sha256": sha256(path), "episodes": episodes, "pair_modes": list(pair_modes)}
     cached = Path(cache_dir) / f"{key['sha256'][:16]}.json"
@@ -174,8 +174,9 @@ def measure_team(job: tuple) -> tuple[list[dict], str]:
         if {k: saved.get(k) for k in key} == key:
             rows = [r | {"team": path} for r in saved["rows"]]
             lines = "".join(json.dumps({"team": path} | r) + "\n" for r in saved["raw"])
+            record = {"team": path, "sha256": key["sha256"], "measured_with": saved.get("measured_with")}
             print(f"{path}: measured before ({cached}), read back", flush=True)
-            return rows, lines
+            return rows, lines, record
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
         pass  # no cache, or one that cannot be read as such: measure the team (and write the cache anew)
     torch.set_num_threads(1)
@@ -186,7 +187,7 @@ def measure_team(job: tuple) -> tuple[list[dict], str]:
     measured_with = experiment.provenance(__file__)  # the commit and the CPU that played the episodes
     tmp.write_text(json.dumps(key | {"team": path, "measured_with": measured_with, "rows": rows, "raw": per_episode}))
     os.replace(tmp, cached)  # whole or absent: a run cut off mid-team leaves no half result
-    return rows, raw.getvalue()
+    return rows, raw.getvalue(), {"team": path, "sha256": key["sha256"], "measured_with": measured_with}
 
 
 def pooled(rows: list[dict]) -> list[dict]:
@@ -308,14 +309,11 @@ def main(args: Args) -> None:
             results = workers.map(measure_team, jobs)  # in the order of the checkpoints
     else:
         results = [measure_team(job) for job in jobs]
-    rows = [row for team_rows, _ in results for row in team_rows]
-    teams = []
-    for path in args.checkpoints:
-        saved = json.loads((out / "teams" / f"{sha256(path)[:16]}.json").read_text())
-        teams.append({"team": path, "sha256": saved["sha256"], "measured_with": saved.get("measured_with")})
+    rows = [row for team_rows, _, _ in results for row in team_rows]
+    teams = [record for _, _, record in results]
     options = {"episodes": args.episodes, "pair_modes": args.pair_modes}
     (out / "provenance.json").write_text(json.dumps({"options": options, "teams": teams}, indent=1) + "\n")
-    (out / "severity.jsonl").write_text("".join(lines for _, lines in results))
+    (out / "severity.jsonl").write_text("".join(lines for _, lines, _ in results))
     pool = pooled(rows)
     write(rows, pool, out)
     figure(pool, out)
