@@ -29,6 +29,7 @@ def write_run(runs: Path, name: str, method: str, seed: int, after: list[float],
     rows = [{"kind": "eval", "episode": 100 * (k + 1), "origin_distance": d} for k, d in enumerate(distances)]
     rows.insert(5, {"kind": "test", "episode": 500, "origin_distance": -99.0})  # tests do not count
     (folder / "eval.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    (folder / "summary.json").write_text("{}")  # a finished run
 
 
 def test_run_metrics_by_hand():
@@ -97,6 +98,24 @@ def test_a_second_leg_failing_later_is_another_failure(tmp_path):
         "one__mqf__1": "lock agent_2",
         "two__mqf__1": "lock agent_2 + agent_3@501",
     }
+
+
+def test_an_unfinished_run_is_skipped_unless_asked_for(tmp_path):
+    runs = tmp_path / "runs"
+    write_run(runs, "done__mqf__1", "MQF", 1, [4.0] * 6)
+    write_run(runs, "going__mqf__2", "MQF", 2, [2.0] * 3)
+    (runs / "going__mqf__2" / "summary.json").unlink()
+    assert [r["run"] for r in study.load(study.Args(runs_dir=str(runs)))] == ["done__mqf__1"]
+    preview = study.load(study.Args(runs_dir=str(runs), unfinished=True))
+    assert [(r["run"], r["finished"], r["final"]) for r in preview] == [
+        ("done__mqf__1", True, 4.0),
+        ("going__mqf__2", False, 2.0),
+    ]
+    study.write(preview, *study.pooled(preview), tmp_path / "out")
+    assert (
+        "**A preview**: still in progress, read to their latest eval: going__mqf__2."
+        in (tmp_path / "out" / "study.md").read_text()
+    )
 
 
 def test_no_matching_run_is_a_one_line_error(tmp_path):

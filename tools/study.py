@@ -14,11 +14,12 @@ From its greedy "eval" rows (origin_distance):
 - regain: episodes from the failure to the first eval at >= 90% of before; censored (never) if none;
 - final: the mean of the last 5 evals.
 
-Pooled rows give the mean over seeds with a Student-t 95% CI and each seed's value (the CIs of one run's
-evaluations would describe that seed only), and the median regain time over seeds (censored: a seed that never
-regains counts as the latest). Paired: each CA variant minus MQF on the same seed and failure, with a two-sided
-sign test (ties dropped; two censored times tie, one censored is the later) and, for the final distance, a
-Wilcoxon signed-rank test. Writes study.md, study.csv and fig_study.png (each failure's eval distances after it:
+Only finished runs (with a summary.json) count; --unfinished previews the rest, read to their latest eval and named
+above the table. Pooled rows give the mean over seeds with a Student-t 95% CI and each seed's value (the CIs of one
+run's evaluations would describe that seed only), and the median regain time over seeds (censored: a seed that
+never regains counts as the latest). Paired: each CA variant minus MQF on the same seed and failure, with a
+two-sided sign test (ties dropped; two censored times tie, one censored is the later) and, for the final distance,
+a Wilcoxon signed-rank test. Writes study.md, study.csv and fig_study.png (each failure's eval distances after it:
 a thin line per run, a thick one the mean over the seeds).
 """
 
@@ -53,6 +54,8 @@ class Args:
     """short labels for CA-MQF graphs, GRAPH=LABEL (the text before the last '=')"""
     out_dir: str = "results/ant_study"
     """folder for study.md, study.csv and fig_study.png"""
+    unfinished: bool = False
+    """also read runs still in progress (no summary.json), for a preview: their "final" is their latest 5 evals"""
 
 
 def run_metrics(rows: list[dict], failed_at: int) -> dict:
@@ -81,6 +84,10 @@ def load(args: Args) -> list[dict]:
             continue
         if not (folder / "config.json").is_file() or not (folder / "eval.jsonl").is_file():
             continue
+        finished = (folder / "summary.json").is_file()
+        if not finished and not args.unfinished:
+            print(f"skipped {folder.name}: unfinished (no summary.json; --unfinished reads it)", file=sys.stderr)
+            continue
         config = json.loads((folder / "config.json").read_text())
         if config.get("env_id", "").startswith("gridworld") or "malfunction_mode" not in config:
             continue
@@ -96,7 +103,7 @@ def load(args: Args) -> list[dict]:
             print(f"skipped {folder.name}: {e}", file=sys.stderr)
             continue
         legs = " + ".join([config["malfunction_agent"], *config.get("later_malfunctions", [])])
-        labelled = {"run": folder.name, "failure": f"{failure} {legs}", "method": method}
+        labelled = {"run": folder.name, "failure": f"{failure} {legs}", "method": method, "finished": finished}
         curve = [
             (r["episode"] - config["malfunction_episode"], r["origin_distance"])
             for r in rows
@@ -172,6 +179,10 @@ def write(runs: list[dict], summary: list[dict], pairs: list[dict], out: Path) -
         "95% CI [each seed]; regain: median over seeds [each seed].",
         "",
     ]
+    partial = [r["run"] for r in runs if not r["finished"]]
+    if partial:
+        lines += [f"**A preview**: still in progress, read to their latest eval: {', '.join(partial)}."]
+        lines += [""]
     lines += ["| failure | method | seeds | before | drop | final | regain |", "|---|---|---|---|---|---|---|"]
     for r in summary:
         cells = [r["failure"], r["method"], ", ".join(map(str, r["seeds"]))]
