@@ -84,6 +84,8 @@ def test_the_study_pairs_each_ca_variant_with_mqf_seed_by_seed(tmp_path):
     assert pair["final_diff"] == pytest.approx([(42 + s) / 5 - 6.8 for s in (1, 2, 3)])  # MQF: 5, 6, 7, 8, 8
     assert pair["final_sign_p"] == pytest.approx(0.25) and pair["regain_sign_p"] == pytest.approx(0.25)
     assert pair["regain_diff"] == [-math.inf] * 3  # CA regains, MQF never
+    g2 = {(p["method"], p["against"]): p for p in pairs}[("CA-MQF [healthy-legs]", "CA-MQF")]
+    assert g2["regain_diff"] == [-200.0] * 3 and g2["regain_sign_p"] == pytest.approx(0.25)  # 100 against 300
     table = (out / "study.md").read_text()
     assert "CA-MQF [healthy-legs]" in table and "never" in table
     assert "_curve" not in open(out / "study.csv").readline() and (out / "fig_study.png").stat().st_size > 0
@@ -98,6 +100,34 @@ def test_a_second_leg_failing_later_is_another_failure(tmp_path):
         "one__mqf__1": "lock agent_2",
         "two__mqf__1": "lock agent_2 + agent_3@501",
     }
+
+
+def test_a_variant_on_two_failures_gets_a_pooled_row_of_every_pair(tmp_path):
+    runs = tmp_path / "runs"
+    for seed in (1, 2, 3):  # CA-MQF ends `seed` m ahead of MQF on the one-leg failure, 1 m behind on the two-leg one
+        write_run(runs, f"a__mqf__{seed}", "MQF", seed, [5.0] * 6)
+        write_run(runs, f"a__ca__{seed}", "CA-MQF", seed, [5.0 + seed] * 6)
+        write_run(runs, f"b__mqf__{seed}", "MQF", seed, [4.0] * 6, later=["agent_3@501"])
+        write_run(runs, f"b__ca__{seed}", "CA-MQF", seed, [3.0] * 6, later=["agent_3@501"])
+    write_run(runs, "b__g2__1", "CA-MQF", 1, [9.0] * 6, graph=GRAPH2, later=["agent_3@501"])  # one failure: no pool
+    _, pairs = study.pooled(study.load(study.Args(runs_dir=str(runs))))
+    assert [(p["failure"], p["method"], p["against"]) for p in pairs] == [
+        ("lock agent_2", "CA-MQF", "MQF"),
+        ("lock agent_2 + agent_3@501", "CA-MQF", "MQF"),
+        ("lock agent_2 + agent_3@501", f"CA-MQF [{GRAPH2}]", "MQF"),
+        ("lock agent_2 + agent_3@501", f"CA-MQF [{GRAPH2}]", "CA-MQF"),  # the second graph against the first
+        ("pooled: 2 failures", "CA-MQF", "MQF"),
+    ]
+    second = pairs[3]
+    assert second["seeds"] == [1] and second["final_diff"] == pytest.approx([9.0 - 3.0])
+    assert second["regain_diff"] == [-math.inf]  # it regains 9 m at its first eval, CA-MQF never
+    pool = pairs[-1]
+    assert pool["seeds"] == [1, 2, 3, 1, 2, 3] and pool["final_diff"] == pytest.approx([1, 2, 3, -1, -1, -1])
+    assert pool["final_sign_p"] == pytest.approx(1.0)  # 3 of 6 positive
+    # Wilcoxon: |d| = 1, 2, 3, 1, 1, 1 ranks 2.5, 5, 6, 2.5, 2.5, 2.5 (ties averaged); W+ = 13.5, 10.5 expected; of the
+    # 2^6 sign flips, 42 put W+ at least 3 from 10.5: p = 42/64
+    assert pool["final_wilcoxon_p"] == pytest.approx(42 / 64)
+    assert pairs[0]["final_sign_p"] == pytest.approx(0.25) and pool["regain_diff"] == [0.0] * 6  # all never: ties
 
 
 def test_an_unfinished_run_is_skipped_unless_asked_for(tmp_path):
