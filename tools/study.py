@@ -23,7 +23,7 @@ two-sided sign test (ties dropped; two censored times tie, one censored is the l
 a Wilcoxon signed-rank test; a variant run on more than one failure also gets a row "pooled: N failures", whose
 pairs are every (failure, seed) pair in the order of the rows above it (five seeds alone cannot give a two-sided
 p below 2/32 = 0.0625). Writes study.md, study.csv and fig_study.png (each failure's eval distances after it:
-a thin line per run, a thick one the mean over the seeds).
+a thin line per run, a thick one the mean over the seeds, a dashed one the runs' mean regain level).
 """
 
 from __future__ import annotations
@@ -251,6 +251,8 @@ def figure(runs: list[dict], out: Path) -> None:
             mean = [float(np.mean([c[e] for c in curves])) for e in common]
             ax.plot(common, mean, color=colours.get(method, "k"), lw=2, label=f"{method} ({len(group)} seeds)")
         ax.axvline(0, color="k", lw=0.8, ls=":")
+        level = REGAIN * float(np.mean([r["before"] for r in runs if r["failure"] == failure]))
+        ax.axhline(level, color="k", lw=0.8, ls="--", label=f"{REGAIN:.0%} of before (mean over the runs)")
         ax.set_title(failure, fontsize=9)
         ax.set_xlabel("episodes since the failure")
         ax.legend(fontsize=7)
