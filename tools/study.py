@@ -17,13 +17,13 @@ From its greedy "eval" rows (origin_distance):
 Only finished runs (with a summary.json) count; --unfinished previews the rest, read to their latest eval and named
 above the table. Pooled rows give the mean over seeds with a Student-t 95% CI and each seed's value (the CIs of one
 run's evaluations would describe that seed only), and the median regain time over seeds (censored: a seed that
-never regains counts as the latest). Paired: each CA variant minus MQF on the same seed and failure (a second graph also minus CA-MQF's
-drop_malfunctioning), with a
-two-sided sign test (ties dropped; two censored times tie, one censored is the later) and, for the final distance,
-a Wilcoxon signed-rank test; a variant run on more than one failure also gets a row "pooled: N failures", whose
-pairs are every (failure, seed) pair in the order of the rows above it (five seeds alone cannot give a two-sided
-p below 2/32 = 0.0625). Writes study.md, study.csv and fig_study.png (each failure's eval distances after it:
-a thin line per run, a thick one the mean over the seeds, a dashed one the runs' mean regain level).
+never regains counts as the latest). Paired: each CA variant minus MQF on the same seed and failure (a second graph
+also minus CA-MQF's drop_malfunctioning), with a two-sided sign test (ties dropped; two censored times tie, one
+censored is the later) and, for the final distance, a Wilcoxon signed-rank test; a variant run on more than one
+failure also gets a row "pooled: N failures", whose pairs are every (failure, seed) pair in the order of the rows
+above it (five seeds alone cannot give a two-sided p below 2/32 = 0.0625). Writes study.md, study.csv and
+fig_study.png (each failure's eval distances after it: a thin line per run, a thick one the mean over the seeds, a
+dashed one the runs' mean regain level).
 """
 
 from __future__ import annotations
@@ -147,9 +147,9 @@ def pooled(runs: list[dict]) -> tuple[list[dict], list[dict]]:
         summary.append(row)
     pooled_by = {}  # (method, against) -> [(failure, seed, run, baseline run)] over every failure they share
     for (failure, method), group in sorted(groups.items()):
-        for against in ("MQF", "CA-MQF"):  # every CA variant against MQF, a second graph also against CA-MQF's
+        for against in baselines(method):
             baseline = {r["seed"]: r for r in groups.get((failure, against), [])}
-            if method == against or (against == "CA-MQF" and not method.startswith("CA-MQF [")) or not baseline:
+            if not baseline:
                 continue
             matched = [(failure, r["seed"], r, baseline[r["seed"]]) for r in group if r["seed"] in baseline]
             matched.sort(key=lambda m: m[1])
@@ -162,14 +162,20 @@ def pooled(runs: list[dict]) -> tuple[list[dict], list[dict]]:
     return summary, pairs
 
 
+def baselines(method: str) -> list[str]:
+    """What a method is paired against: every CA variant against MQF, a second graph also against CA-MQF's."""
+    if method == "MQF":
+        return []
+    return ["MQF", "CA-MQF"] if method.startswith("CA-MQF [") else ["MQF"]
+
+
 def paired(failure: str, method: str, against: str, matched: list[tuple]) -> dict:
     """method minus against over matched (failure, seed, run, baseline run): final distance and regain time."""
     final = [run["final"] - base["final"] for _, _, run, base in matched]
     regain = [censored_diff(run["regain"], base["regain"]) for _, _, run, base in matched]
     wilcoxon = float(stats.wilcoxon(final).pvalue) if len(final) >= 2 and np.any(final) else math.nan
     pair = {"failure": failure, "method": method, "against": against, "seeds": [seed for _, seed, _, _ in matched]}
-    pair |= {"final_diff": final}
-    pair |= {"final_sign_p": sign_test(final), "final_wilcoxon_p": wilcoxon}
+    pair |= {"final_diff": final, "final_sign_p": sign_test(final), "final_wilcoxon_p": wilcoxon}
     return pair | {"regain_diff": regain, "regain_sign_p": sign_test(regain)}
 
 
@@ -214,16 +220,17 @@ def write(runs: list[dict], summary: list[dict], pairs: list[dict], out: Path) -
         "Paired by seed, method − against (two-sided sign test; Wilcoxon signed-rank for the final distance):",
         "",
     ]
-    lines += ["| failure | method | against | seeds | final distance difference | sign p | Wilcoxon p "]
-    lines[-1] += "| regain difference | sign p |"
+    lines += [
+        "| failure | method | against | seeds | final distance difference | sign p | Wilcoxon p "
+        "| regain difference | sign p |"
+    ]
     lines += ["|---|---|---|---|---|---|---|---|---|"]
     for p in pairs:
         final = ", ".join(f"{d:+.2f}" for d in p["final_diff"])
         never = {-math.inf: f"{p['against']} never", math.inf: "it never"}
         regain = ", ".join(never.get(d, f"{d:+.0f}") for d in p["regain_diff"])
         cells = [p["failure"], p["method"], p["against"], ", ".join(map(str, p["seeds"])), final]
-        cells += [fmt(p["final_sign_p"])]
-        cells += [fmt(p["final_wilcoxon_p"]), regain, fmt(p["regain_sign_p"])]
+        cells += [fmt(p["final_sign_p"]), fmt(p["final_wilcoxon_p"]), regain, fmt(p["regain_sign_p"])]
         lines.append("| " + " | ".join(cells) + " |")
     (out / "study.md").write_text("\n".join(lines) + "\n")
 
