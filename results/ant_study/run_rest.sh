@@ -17,6 +17,7 @@ pretrain_snapshot=$1 branch_snapshot=$2 workdir=$3
 protocol=(--total-episodes 16000 --malfunction-episode 8000 --eval-every 200 --eval-episodes 20 --test-episodes 500
     --checkpoint-every 500)
 runner=(python tools/runner.py --protocol ant --workers 2 --workdir "$workdir")
+poll=${RUN_REST_POLL_S:-30}  # seconds between looks for a team's malfunction.pt (tests make it short)
 
 stop_if_interrupted() { [ "$1" -eq 130 ] && exit 130; return 0; }
 
@@ -30,7 +31,7 @@ team() {  # the seeds' MQF runs to their malfunction.pt (the protocol's pre-trai
         all=1
         for seed in "${missing[@]}"; do [ -f "$workdir/runs/ant__mqf__$seed/malfunction.pt" ] || all=0; done
         [ $all -eq 1 ] && break
-        sleep 30
+        sleep "$poll"
     done
     if [ $all -eq 1 ]; then
         kill -TERM "$pid"  # the runner stops its runs with a checkpoint; a run that goes on later resumes exactly
