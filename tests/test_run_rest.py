@@ -14,8 +14,9 @@ ROOT = Path(__file__).resolve().parents[1]
 STUDY = "study-lock-agent_0+agent_3__iqf_mqf_ca-{}__{}", "study-lock-agent_0+agent_1__iqf_mqf_ca-{}__{}"
 G2 = "study-lock-agent_0+agent_3-g2__iqf_mqf_ca__{}"
 
-# The runner's run names for the chain's commands; each call is logged, a run "finishes" (summary.json) after a
-# few steps unless SIGTERM comes first, and an MQF protocol run writes its malfunction.pt on the way.
+# A stand-in for tools/runner.py: it names the runs as the runner does and logs each call (the snapshot, then the
+# runs still to do); a run "finishes" (summary.json) after a few steps unless SIGTERM comes first, and an MQF
+# protocol run writes its malfunction.pt on the way.
 STANDIN = r"""
 import os, signal, sys, time
 argv = sys.argv[1:]
