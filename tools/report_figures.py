@@ -97,7 +97,8 @@ def ant_trajectories(plt, groups: dict):
     if not paths:
         return None
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.8), sharex=True, sharey=True)
-    styles = ("-", "--", ":", "-.")  # one line style per seed, one colour per method
+    # one line style per seed (five before they repeat: dash-dot-dot is the fifth), one colour per method
+    styles = ("-", "--", ":", "-.", (0, (3, 1, 1, 1, 1, 1)))
     for m, seed, phase, xy in paths:
         ax = axes[int(phase == "after")]
         ax.plot(
