@@ -17,7 +17,9 @@ import study  # noqa: E402
 GRAPH2 = "all|self,agent_1>agent_1:0,agent_1>agent_0:0.3333333333"
 
 
-def write_run(runs: Path, name: str, method: str, seed: int, after: list[float], graph="drop_malfunctioning", later=()):
+def write_run(
+    runs: Path, name: str, method: str, seed: int, after: list[float], graph="drop_malfunctioning", later=(), tests=()
+):
     """Evals every 100 episodes: 5 before the failure at episode 500 at 10 m, then `after`."""
     folder = runs / name
     folder.mkdir(parents=True)
@@ -28,6 +30,8 @@ def write_run(runs: Path, name: str, method: str, seed: int, after: list[float],
     distances = [10.0] * 5 + after
     rows = [{"kind": "eval", "episode": 100 * (k + 1), "origin_distance": d} for k, d in enumerate(distances)]
     rows.insert(5, {"kind": "test", "episode": 500, "origin_distance": -99.0})  # tests do not count
+    for episode, team_return in tests:  # greedy tests after the failure: (episode, team return per episode)
+        rows.append({"kind": "test", "episode": episode, "origin_distance": -99.0, "team_return": team_return})
     (folder / "eval.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     (folder / "summary.json").write_text("{}")  # a finished run
 
@@ -146,6 +150,32 @@ def test_an_unfinished_run_is_skipped_unless_asked_for(tmp_path):
         "**A preview**: still in progress, read to their latest eval: going__mqf__2."
         in (tmp_path / "out" / "study.md").read_text()
     )
+
+
+def test_collapses_count_runs_whose_final_test_return_falls_below_the_threshold(tmp_path):
+    runs = tmp_path / "runs"
+    # MQF: seed 1 collapses (final test -150 < -100); its earlier test at episode 600 (+50) is not the final one
+    write_run(runs, "a__mqf__1", "MQF", 1, [5.0] * 6, tests=[(600, 50.0), (1100, -150.0)])
+    write_run(runs, "a__mqf__2", "MQF", 2, [5.0] * 6, tests=[(1100, -99.0)])  # just above the threshold
+    write_run(runs, "a__ca__1", "CA-MQF", 1, [5.0] * 6, tests=[(1100, -120.0)])
+    write_run(runs, "a__ca__2", "CA-MQF", 2, [5.0] * 6)  # no test after the failure: not counted
+    write_run(runs, "b__ca__1", "CA-MQF", 1, [5.0] * 6, later=["agent_3@501"], tests=[(1100, 10.0)])
+    loaded = study.load(study.Args(runs_dir=str(runs)))
+    assert {r["run"]: r["final_test_return"] for r in loaded}["a__mqf__1"] == -150.0
+    assert math.isnan({r["run"]: r["final_test_return"] for r in loaded}["a__ca__2"])
+    rows = {(c["failure"], c["method"]): c for c in study.collapses(loaded, -100.0)}
+    assert rows[("lock agent_2", "MQF")]["collapsed"] == [1] and rows[("lock agent_2", "MQF")]["tested"] == 2
+    assert rows[("lock agent_2", "CA-MQF")]["collapsed"] == [1] and rows[("lock agent_2", "CA-MQF")]["tested"] == 1
+    pool = rows[("pooled: 2 failures", "CA-MQF")]  # CA-MQF ran on both failures, MQF on one: no MQF pool
+    assert pool["collapsed"] == [1] and pool["tested"] == 2 and ("pooled: 2 failures", "MQF") not in rows
+    # Wilson 95% for 1 of 2: (p + z^2/2n -+ z sqrt(p(1-p)/n + z^2/4n^2)) / (1 + z^2/n), z = 1.959964
+    z = 1.959963984540054
+    centre, half = 0.5 + z * z / 4, z * math.sqrt(0.25 / 2 + z * z / 16)
+    assert (pool["low"], pool["high"]) == pytest.approx(
+        ((centre - half) / (1 + z * z / 2), (centre + half) / (1 + z * z / 2))
+    )
+    study.write(loaded, *study.pooled(loaded), tmp_path / "out", study.collapses(loaded, -100.0), -100.0)
+    assert "| lock agent_2 | MQF | 1 of 2 | 1 | 0.50 (0.09–0.91) |" in (tmp_path / "out" / "study.md").read_text()
 
 
 def test_no_matching_run_is_a_one_line_error(tmp_path):

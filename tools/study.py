@@ -12,7 +12,13 @@ From its greedy "eval" rows (origin_distance):
 - before: the mean distance of the last 5 evals before the failure (the branch's rows copied from its source);
 - drop: before minus the mean of the first 5 evals after it;
 - regain: episodes from the failure to the first eval at >= 90% of before; censored (never) if none;
-- final: the mean of the last 5 evals.
+- final: the mean of the last 5 evals;
+- final test return: the team return per episode of its last greedy "test" row after the failure (NaN if none).
+
+A run has collapsed if its final test return is below --collapse-return (-100 by default). This measure is
+exploratory: its threshold was set after the first 18 runs were seen (their final tests' returns fell into two
+clusters, -151 to -170 and -38 to +118). The counts per failure and method, and per method over the failures, get
+Wilson 95% intervals.
 
 Only finished runs (with a summary.json) count; --unfinished previews the rest, read to their latest eval and named
 above the table. Pooled rows give the mean over seeds with a Student-t 95% CI and each seed's value (the CIs of one
@@ -42,7 +48,7 @@ import tyro
 from scipy import stats
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from report_stats import censored_quantiles, mean_ci  # noqa: E402
+from report_stats import censored_quantiles, mean_ci, wilson  # noqa: E402
 
 WINDOW, REGAIN = 5, 0.9  # evals averaged before / after the failure and at the end; the share to regain
 
@@ -59,6 +65,8 @@ class Args:
     """folder for study.md, study.csv and fig_study.png"""
     unfinished: bool = False
     """also read runs still in progress (no summary.json), for a preview: their "final" is their latest 5 evals"""
+    collapse_return: float = -100.0
+    """a run has collapsed if its final greedy test's team return per episode is below this (exploratory)"""
 
 
 def run_metrics(rows: list[dict], failed_at: int) -> dict:
@@ -70,12 +78,14 @@ def run_metrics(rows: list[dict], failed_at: int) -> dict:
         raise ValueError("needs eval rows before and after the failure")
     level = float(np.mean(before))
     regained = [r["episode"] - failed_at for r in after if r["origin_distance"] >= REGAIN * level]
+    tests = [r for r in rows if r.get("kind") == "test" and r["episode"] > failed_at and "team_return" in r]
     return {
         "before": level,
         "drop": level - float(np.mean([r["origin_distance"] for r in after[:WINDOW]])),
         "regain": float(regained[0]) if regained else math.nan,
         "final": float(np.mean([r["origin_distance"] for r in after[-WINDOW:]])),
         "last_episode": after[-1]["episode"],
+        "final_test_return": float(max(tests, key=lambda r: r["episode"])["team_return"]) if tests else math.nan,
     }
 
 
@@ -128,6 +138,26 @@ def censored_diff(a: float, b: float) -> float:
     """a - b for regain times where NaN means never: never vs never ties (0), never is later than any time."""
     a, b = (math.inf if math.isnan(x) else x for x in (a, b))
     return 0.0 if a == b else a - b
+
+
+def collapses(runs: list[dict], threshold: float) -> list[dict]:
+    """Collapsed runs per (failure, method), then per method over its failures: seeds, tested, Wilson 95% CI."""
+    tested = [r for r in runs if not math.isnan(r["final_test_return"])]
+    groups = {}
+    for r in sorted(tested, key=lambda r: (r["failure"], r["method"])):
+        groups.setdefault((r["failure"], r["method"]), []).append(r)
+    for method in sorted({r["method"] for r in tested}):
+        group = [r for r in tested if r["method"] == method]
+        failures = {r["failure"] for r in group}
+        if len(failures) > 1:
+            groups[(f"pooled: {len(failures)} failures", method)] = group
+    out = []
+    for (failure, method), group in groups.items():
+        collapsed = sorted(r["seed"] for r in group if r["final_test_return"] < threshold)
+        low, high = wilson(len(collapsed), len(group))
+        out.append({"failure": failure, "method": method, "collapsed": collapsed, "tested": len(group)})
+        out[-1] |= {"low": low, "high": high}
+    return out
 
 
 def pooled(runs: list[dict]) -> tuple[list[dict], list[dict]]:
@@ -189,7 +219,9 @@ def episodes(t: float) -> str:
     return "never" if math.isinf(t) else f"{t:.0f}"
 
 
-def write(runs: list[dict], summary: list[dict], pairs: list[dict], out: Path) -> None:
+def write(
+    runs: list[dict], summary: list[dict], pairs: list[dict], out: Path, collapsed=(), threshold: float = -100.0
+) -> None:
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "study.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=[k for k in runs[0] if not k.startswith("_")], extrasaction="ignore")
@@ -232,6 +264,20 @@ def write(runs: list[dict], summary: list[dict], pairs: list[dict], out: Path) -
         cells = [p["failure"], p["method"], p["against"], ", ".join(map(str, p["seeds"])), final]
         cells += [fmt(p["final_sign_p"]), fmt(p["final_wilcoxon_p"]), regain, fmt(p["regain_sign_p"])]
         lines.append("| " + " | ".join(cells) + " |")
+    if collapsed:
+        lines += [
+            "",
+            f"Collapsed runs (exploratory): the final greedy test's team return below {threshold:g} per episode;",
+        ]
+        lines += ["Wilson 95% CI of the share.", "", "| failure | method | collapsed | seeds | share (95% CI) |"]
+        lines += ["|---|---|---|---|---|"]
+        for c in collapsed:
+            seeds = "the rows above" if c["failure"].startswith("pooled") else ", ".join(map(str, c["collapsed"]))
+            seeds = seeds or "none"
+            share = f"{len(c['collapsed']) / c['tested']:.2f} ({c['low']:.2f}–{c['high']:.2f})"
+            lines.append(
+                f"| {c['failure']} | {c['method']} | {len(c['collapsed'])} of {c['tested']} | {seeds} | {share} |"
+            )
     (out / "study.md").write_text("\n".join(lines) + "\n")
 
 
@@ -273,7 +319,8 @@ def main(args: Args) -> None:
     if not runs:
         raise ValueError(f"no Ant run with eval rows in {args.runs_dir} matches {args.include}")
     summary, pairs = pooled(runs)
-    write(runs, summary, pairs, Path(args.out_dir))
+    collapsed = collapses(runs, args.collapse_return)
+    write(runs, summary, pairs, Path(args.out_dir), collapsed, args.collapse_return)
     figure(runs, Path(args.out_dir))
     print(f"wrote {args.out_dir}/study.md, study.csv and fig_study.png ({len(runs)} runs)")
 
