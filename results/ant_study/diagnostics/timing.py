@@ -8,11 +8,14 @@ first eval after the failure whose team return is below -100 per episode.
 """
 
 import json
+import sys
 from pathlib import Path
 
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+ROOT = Path(__file__).resolve().parents[3]
+sys.path.insert(0, str(ROOT / "tools"))
+from same_logs import scalars  # noqa: E402  (the project's event reader: a resumed run's superseded events dropped)
 
-RUNS, Q_ALARM, RETURN_ALARM = Path(__file__).resolve().parents[1] / "runs", 400.0, -100.0
+RUNS, Q_ALARM, RETURN_ALARM = ROOT / "results" / "ant_study" / "runs", 400.0, -100.0
 
 print("| run | Q passes 400 at env step | eval before it: episode, distance (m), return | first eval return < -100 |")
 print("|---|---|---|---|")
@@ -20,14 +23,11 @@ for run in sorted(RUNS.glob("study-*")):
     config = json.loads((run / "config.json").read_text())
     rows = [json.loads(line) for line in (run / "eval.jsonl").read_text().splitlines() if line.strip()]
     evals = [r for r in rows if r["kind"] == "eval" and r["episode"] > config["malfunction_episode"]]
-    q = []
-    for events in sorted(run.glob("events.out.tfevents.*")):
-        acc = EventAccumulator(str(events), size_guidance={"scalars": 0})
-        acc.Reload()
-        if "losses/q_taken_mean" in acc.Tags()["scalars"]:
-            q += acc.Scalars("losses/q_taken_mean")
-    after = sorted((e for e in q if e.step > evals[0]["global_step"] - 1), key=lambda e: e.step)
-    alarm = next((e.step for e in after if abs(e.value) > Q_ALARM), None)
+    failed_at = max(r["global_step"] for r in rows if r["episode"] <= config["malfunction_episode"])
+    q = sorted(
+        (step, v) for (tag, step), v in scalars(run).items() if tag == "losses/q_taken_mean" and step > failed_at
+    )
+    alarm = next((step for step, v in q if abs(v) > Q_ALARM), None)
     if alarm is None:
         continue
     before = [r for r in evals if r["global_step"] <= alarm][-1]
