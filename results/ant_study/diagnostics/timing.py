@@ -4,7 +4,8 @@
 
 For each run whose TensorBoard |mean Q(s, a)| (losses/q_taken_mean) passes 400 after the failure (the runs that do
 not collapse peak at 271-309): the env step where it first does, the greedy eval just before that step, and the
-first eval after the failure whose team return is below -100 per episode.
+first eval after the failure whose team return is below -100 per episode. A run whose return falls below -100 while
+its Q stays under 400 gets a row too, with its peak |mean Q| and where it was.
 """
 
 import json
@@ -28,10 +29,14 @@ for run in sorted(RUNS.glob("study-*")):
         (step, v) for (tag, step), v in scalars(run).items() if tag == "losses/q_taken_mean" and step > failed_at
     )
     alarm = next((step for step, v in q if abs(v) > Q_ALARM), None)
-    if alarm is None:
+    low = next((r for r in evals if r["team_return"] < RETURN_ALARM), None)
+    if alarm is None and low is None:
+        continue
+    low_text = f"episode {low['episode']} (step {low['global_step']})" if low else "none"
+    if alarm is None:  # its return fell, its Q did not pass the alarm: say how high it got, and when
+        step, peak = max(q, key=lambda sv: abs(sv[1]))
+        print(f"| {run.name} | never (peak {abs(peak):.0f} at step {step}) | — | {low_text} |")
         continue
     before = [r for r in evals if r["global_step"] <= alarm][-1]
-    low = next((r for r in evals if r["team_return"] < RETURN_ALARM), None)
-    low_text = f"episode {low['episode']} (step {low['global_step']})" if low else "none"
     seen = f"{before['episode']}, {before['origin_distance']:.2f}, {before['team_return']:.0f}"
     print(f"| {run.name} | {alarm} | {seen} | {low_text} |")
