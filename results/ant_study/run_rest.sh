@@ -1,13 +1,14 @@
 #!/usr/bin/env bash
-# Everything the Ant study still needs, in order, one runner at a time (docs/results.md, "When does Collaborative
-# Adaptation help on the Ant?"); rerun it to resume: a finished run is skipped, a stopped one resumes.
+# Everything the Ant study needed after its first branches, in order, one runner at a time (docs/results.md,
+# "When does Collaborative Adaptation help on the Ant?"); rerun it to resume: a finished run is skipped, a stopped
+# one resumes.
 #   1. the study's branches on seeds 4 and 5 (run_study.sh);
 #   2. Table II's MQF seeds 4 and 5 to episode 16000, then their CA-MQF branches (the zeroed leg);
 #   3. the study's branches on seeds 6 and 7, then on seed 8.
 # It survives a lost workdir. The study's runs committed under results/ant_study/runs/ are copied into the workdir
 # first, so the runner skips them; a Table II run committed under results/ant_protocol/runs/ is skipped here. A team
 # whose malfunction.pt is gone is trained again to that file and stopped there (team below): the same seed on the
-# same CPU model trains the same team (pending/README.md compares the logs).
+# same CPU model trains the same team (history/README.md compares the logs).
 # Usage, from the repository root:
 #   results/ant_study/run_rest.sh /work/snap24 /work/snap25 /work/ant36
 # (the pre-training's snapshot, ced71fc; the branches' snapshot, 21b4b68; the workdir). SIGTERM to the runner that is
