@@ -3,7 +3,7 @@
     python results/ant_study/diagnostics/timing.py > results/ant_study/diagnostics/timing.md
 
 For each run whose TensorBoard |mean Q(s, a)| (losses/q_taken_mean) passes 400 after the failure (the runs that do
-not collapse peak at 271-309): the env step where it first does, the greedy eval just before that step, and the
+not collapse peak at 265-309): the env step where it first does, the greedy eval just before that step, and the
 first eval after the failure whose team return is below -100 per episode. A run whose return falls below -100 while
 its Q stays under 400 gets a row too, with its peak |mean Q| and where it was.
 """
