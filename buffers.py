@@ -23,6 +23,10 @@ class ReplayMemory:
             self.data[k][:, self.pos] = v
         self.pos, self.size = (self.pos + 1) % self.capacity, min(self.size + 1, self.capacity)
 
+    def clear(self) -> None:
+        """Forget every transition (--at-failure empty-memory): the next one is stored at index 0."""
+        self.pos = self.size = 0
+
     def sample(self, rng: np.random.Generator, shape: tuple[int, ...], device: torch.device) -> dict:
         """Uniform indices of the given shape; every array comes back shaped (n_agents or 1, *shape, ...)."""
         idx = rng.integers(0, self.size, size=shape)
@@ -59,6 +63,10 @@ class JointReplayMemory:
         if state is not None:
             self.state[i], self.next_state[i] = state, next_state
         self.pos, self.size = (i + 1) % self.capacity, min(self.size + 1, self.capacity)
+
+    def clear(self) -> None:
+        """Forget every transition (--at-failure empty-memory): the next one is stored at index 0."""
+        self.pos = self.size = 0
 
     def batch(self, idx: np.ndarray, device) -> dict[str, torch.Tensor]:
         """The transitions at idx, the same time steps for every agent."""

@@ -41,6 +41,8 @@ SHELL_OPTIONS |= {"save_model", "track", "wandb_project_name", "wandb_entity", "
 # Besides SHELL_OPTIONS and the script's own, what a branch of a trained team (--branch-from) may change
 BRANCHABLE = {"malfunction_agent", "malfunction_mode", "malfunction_strength", "later_malfunctions", "exp_name"}
 BRANCHABLE |= {"malfunction_checkpoint", "detection", "detection_threshold", "return_threshold", "branch_from"}
+BRANCHABLE |= {"at_failure"}
+TEAM_FILE = ("args", "loop", "nets", "joint_angles")  # what a branch point holds at least: tools/team.py's file
 STOP = []  # SIGTERM or Ctrl-C appends: the run checkpoints at the end of the episode, then exits with 130
 
 
@@ -118,6 +120,21 @@ def fail_legs(loop, args, env, eval_env, lock_angles=None) -> None:
     loop.lock_angles = None if env.lock_angles is None else env.lock_angles.tolist()
 
 
+def at_failure(what: str, loop, memory, optimizers: dict) -> None:
+    """What the team keeps when an agent fails (--at-failure). keep: everything. empty-memory: the replay
+    memory is emptied, and learning waits until it holds the warm-up's transitions again (grid-world:
+    --batch-size; Ant: --learning-starts, gathered by the noisy greedy policy, not at random), as the authors'
+    transfer script, whose fresh trainers start with empty memories. empty-memory-and-optimizer: Adam's
+    moments and step counts start afresh too."""
+    if what == "keep":
+        return
+    memory.clear()
+    loop.memory_emptied_at = loop.global_step
+    if what == "empty-memory-and-optimizer":
+        for optimizer in optimizers.values():
+            optimizer.state.clear()  # Adam makes a parameter's state anew at its next step
+
+
 def ant_rules(args, agents, counts=()) -> list:
     """common_rules and those of the options the two Ant scripts share."""
     counts = ("train_frequency", "eval_episodes", "test_episodes", "torch_threads", *counts)
@@ -175,6 +192,7 @@ class Loop:
     window_loss: float = 0.0  # grid-world: the TD losses of those episodes' last updates, summed
     epsilon_origin: int = 0  # grid-world: the episode epsilon's decay (re)started at
     lock_angles: list | None = None  # Ant: where locked legs are held (envs.py), to fail them again on resume
+    memory_emptied_at: int = 0  # Ant: the global step the replay memory was last emptied at (--at-failure)
 
 
 def grid_row(loop, agents, returns, length, consumed, epsilon) -> dict:
@@ -263,7 +281,7 @@ class Run:
         self.name = args.run_name or default_name
         self.dir = os.path.join("runs", self.name)
         self.checkpoint_path, self.eval_path = f"{self.dir}/checkpoint.pt", f"{self.dir}/eval.jsonl"
-        self.saved, self.branched, self.source_dir = None, False, self.dir
+        self.saved, self.branched, self.team, self.source_dir = None, False, False, self.dir
         if args.resume:
             self.saved, args = self.load(self.checkpoint_path, args, given, SHELL_OPTIONS)
             episode = self.saved["loop"]["episode"]
@@ -275,8 +293,14 @@ class Run:
             # --resume and --run-name describe this command, not the source's: a source resumed before its
             # malfunction saved resume=True, and a branch that kept it would write no config.json
             this_command = given | {"resume", "run_name"}
-            self.saved, args = self.load(args.branch_from, args, this_command, may_change, ("joint_angles",))
+            self.saved, args = self.load(args.branch_from, args, this_command, may_change, TEAM_FILE)
             self.branched, self.source_dir = True, os.path.dirname(args.branch_from)
+            self.team = not any(k in self.saved for k in ("memory", "optimizers", "rng"))  # tools/team.py's file
+            needs = "empty-memory-and-optimizer"
+            fresh = not self.team or getattr(args, "at_failure", "keep") == needs
+            check(
+                [(fresh, f"{args.branch_from} is a team file (no memory or optimizer): it needs --at-failure {needs}")]
+            )
         if self.saved:
             with open(os.path.join(self.source_dir, "eval.jsonl")) as f:
                 self.eval_rows = f.readlines()[: self.saved["loop"]["eval_lines"]]  # later rows are redone
@@ -284,9 +308,11 @@ class Run:
                 raise ValueError(f"{self.source_dir}/eval.jsonl has fewer rows than its checkpoint recorded")
         self.args = args
 
-    def load(self, path, args, given, may_change, needs=()):
+    def load(self, path, args, given, may_change, needs=("args", "loop", "rng", "memory")):
         """The checkpoint at path and the run's options: the saved ones, but for those given that may change."""
-        ckpt = load_checkpoint(path, self.script, self.format, ("args", "loop", "rng", "memory", *needs))
+        ckpt = load_checkpoint(path, self.script, self.format, needs)
+        missing = [k for k in ("rng", "memory") if k not in ckpt and "optimizers" in ckpt]
+        check([(not missing, f"{path} is incomplete: it lacks {', '.join(missing)}")])
         saved = ckpt["args"]
         differ = sorted(k for k in given - may_change if getattr(args, k) != saved.get(k))
         if differ:
@@ -332,13 +358,18 @@ class Run:
         self.start_step = self.start_episode = 0
         if self.saved is None:
             return Loop()
-        for key, objects in state.items():  # e.g. nets={"qf": qf, ...}, memory=memory
-            for name, obj in objects.items() if isinstance(objects, dict) else [(None, objects)]:
-                obj.load_state_dict(self.saved[key] if name is None else self.saved[key][name])
-        rng.bit_generator.state = self.saved["rng"]["numpy"]
-        torch.set_rng_state(self.saved["rng"]["torch"])
-        if torch.cuda.is_available() and self.saved["rng"]["cuda"] is not None:
-            torch.cuda.set_rng_state_all(self.saved["rng"]["cuda"])
+        if self.team:  # a team file holds the acting network only: the target starts as it, the rest afresh
+            (acting,) = self.saved["nets"].values()  # (the memory empty, Adam new, the RNGs seeded by --seed)
+            for net in state["nets"].values():
+                net.load_state_dict(acting)
+        else:
+            for key, objects in state.items():  # e.g. nets={"qf": qf, ...}, memory=memory
+                for name, obj in objects.items() if isinstance(objects, dict) else [(None, objects)]:
+                    obj.load_state_dict(self.saved[key] if name is None else self.saved[key][name])
+            rng.bit_generator.state = self.saved["rng"]["numpy"]
+            torch.set_rng_state(self.saved["rng"]["torch"])
+            if torch.cuda.is_available() and self.saved["rng"]["cuda"] is not None:
+                torch.cuda.set_rng_state_all(self.saved["rng"]["cuda"])
         loop = Loop(**self.saved["loop"])
         if self.branched:  # malfunction.pt was written just before the leg failed: it fails now, where it stood
             loop.phase, loop.failed = "after", [self.args.malfunction_agent]

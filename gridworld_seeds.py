@@ -288,6 +288,10 @@ if __name__ == "__main__":
                     loop.phase, loop.failed = "after", loop.failed + ([agent] if agent else [])
                     s.env.set_malfunction(loop.failed, args.malfunction_mode)
                     s.eval_env.set_malfunction(loop.failed, args.malfunction_mode)
+                    experiment.at_failure(args.at_failure, loop, s.memory, {"q_network": s.optimizer})
+                    if args.at_failure == "empty-memory-and-optimizer":  # the seeds' one Adam forgets this seed
+                        for p in s.q_network.parameters():
+                            optimizer.state.pop(p, None)
             change = s.monitor.episode_end(loop.episode, float(s.episode_returns.sum()), loop.global_step)
             if change:  # the team is told (the oracle), or finds out (a detector's alarm)
                 loop.named, alarm = change

@@ -59,7 +59,7 @@ class Args:
     malfunction_checkpoint: bool = False
     """if toggled, write runs/{run_name}/malfunction.pt at the malfunction episode, before the leg fails"""
     branch_from: str | None = None
-    """a malfunction.pt to start from with its options: only what happens after the malfunction may change"""
+    """a malfunction.pt or a team file (tools/team.py) to start from, with its options: only the after may change"""
     log_every: int = 100
     """a progress line every this many episodes"""
 
@@ -84,6 +84,8 @@ class Args:
     """weak: the torque factor in [0, 1] (default 0.25); noisy: the std of the noise added to it (default 0.5)"""
     later_malfunctions: tuple[str, ...] = ()
     """more failures after the first, AGENT@EPISODE each (e.g. agent_3@12000): that leg fails too, same mode"""
+    at_failure: Literal["keep", "empty-memory", "empty-memory-and-optimizer"] = "keep"
+    """what the team keeps when a leg fails: everything, an empty memory, or that and a fresh Adam (experiment.py)"""
     detection: Literal["oracle", "behaviour", "return"] = "oracle"
     """who tells the team who failed: oracle (the paper's assumption), or detection.py's behaviour or return"""
     detection_threshold: float = 20.0
@@ -125,17 +127,14 @@ class Args:
     tau: float = 0.01
     """soft target update rate, applied as --tau-per says (the paper's 0.01)"""
     tau_per: Literal["env-step", "update"] = "update"
-    """where --tau applies: update (the authors' code) or env-step (the paper's text, "at each time-step":
-    compounded to 1-(1-tau)^train_frequency per update, 10x faster; MQF's Q diverged with it: docs/continuous.md)"""
+    """where --tau applies: update (the authors' code) or env-step (the paper's text: 10x faster; docs/continuous.md)"""
     td_loss: Literal["squared", "huber"] = "huber"
-    """TD loss: huber with --huber-delta (the authors' code: smooth L1, delta 1) or squared (the paper's
-    text); Huber with --tau-per update was the stable pair in the ablation (docs/continuous.md)"""
+    """huber with --huber-delta (the authors' code; with --tau-per update the stable pair) or squared (the paper's)"""
     huber_delta: float = 1.0
     """the Huber loss's delta: quadratic for |TD error| <= delta, linear beyond"""
     target_value: Literal["max", "top-mean"] = "top-mean"
-    """the next state's value: top-mean: the mean of the target net's top --top-fraction of the sampled actions'
-    values (the authors' quantile option; with max, Q ran away after the failure: docs/continuous.md); max: their
-    maximum (the paper's text)"""
+    """V(s'): top-mean, the mean of the target's top --top-fraction of the sampled actions' values (the authors'
+    quantile; with max, Q ran away after the failure: docs/continuous.md), or max, their maximum (the paper's text)"""
     top_fraction: float | None = None
     """with --target-value top-mean: the share of sampled actions averaged (None: 1% for mqf and ca-mqf, the
     authors' quantile; 10% for iqf, whose Q ran away with 1% [inferred]: docs/continuous.md)"""
@@ -296,9 +295,8 @@ if __name__ == "__main__":
         schedule = experiment.malfunction_schedule(args, env.agents)
         planned = [agent for _, agent in schedule]
         graph_sequence(args.relational_graph, env.agents, planned)  # a bad graph is refused before anything is written
-        monitor = detection.monitor(
-            args.detection, schedule, env.agents, args.detection_threshold, args.return_threshold
-        )
+        thresholds = args.detection_threshold, args.return_threshold
+        monitor = detection.monitor(args.detection, schedule, env.agents, *thresholds)
         run.start({"method": METHODS[args.algo], "env_id": env_id, "agents": list(env.agents)})
 
     np.random.seed(args.seed)
@@ -319,6 +317,8 @@ if __name__ == "__main__":
     nets, optimizers = {"qf": qf, "target": target}, {"qf": optimizer}
     state = dict(nets=nets, optimizers=optimizers, memory=memory, monitor=monitor)  # what a checkpoint holds
     loop = run.restore(rng, **state)
+    if run.branched:  # the leg fails now: what the team keeps of its training
+        experiment.at_failure(args.at_failure, loop, memory, optimizers)
     if loop.failed:  # the legs fail as they did before the checkpoint (a branch's: now)
         experiment.fail_legs(loop, args, env, eval_env, loop.lock_angles)
     mixing = mixing_weights(args.algo, graph_now(args.relational_graph, env.agents, loop.named, planned), device)
@@ -336,7 +336,8 @@ if __name__ == "__main__":
         obs, ep_return, loop.global_step = next_obs, ep_return + reward, loop.global_step + 1
 
         # ALGO LOGIC: learn (one shared minibatch of transitions for all agents)
-        if loop.global_step > args.learning_starts and loop.global_step % args.train_frequency == 0:
+        refilled = loop.global_step - loop.memory_emptied_at > args.learning_starts  # the warm-up, or its refill
+        if refilled and loop.global_step % args.train_frequency == 0:
             b = memory.batch(rng.integers(0, memory.size, args.batch_size), device)
             with torch.no_grad():  # one fresh action sample per update, shared by the whole batch
                 samples = torch.empty(args.n_action_samples, act_dim, device=device).uniform_(-1, 1)
@@ -352,9 +353,8 @@ if __name__ == "__main__":
             if loop.n_updates % 100 == 0:  # a runaway Q shows in q_taken_mean and grad_norm long before the returns
                 grad_norm = nn.utils.get_total_norm([p.grad for p in qf.parameters()]).item()
                 scalars = dict(td_loss=loss.item(), td_loss_mse=td_loss(q.detach(), y).item(), grad_norm=grad_norm)
-                scalars |= dict(
-                    q_taken_mean=q.mean().item(), target_mean=y.mean().item(), reward_mean=b["rewards"].mean().item()
-                )
+                scalars |= dict(q_taken_mean=q.mean().item(), target_mean=y.mean().item())
+                scalars["reward_mean"] = b["rewards"].mean().item()
                 run.scalars({f"losses/{tag}": value for tag, value in scalars.items()}, loop.global_step)
         if not (terminated or truncated):
             continue
@@ -381,6 +381,7 @@ if __name__ == "__main__":
             if loop.episode == at:
                 loop.phase, loop.failed = "after", loop.failed + [agent]
                 experiment.fail_legs(loop, args, env, eval_env)
+                experiment.at_failure(args.at_failure, loop, memory, optimizers)
         change = monitor.episode_end(loop.episode, ep_return, loop.global_step, memory)
         if change:  # the team is told (the oracle), or finds out (a detector's alarm)
             loop.named, alarm = change

@@ -85,6 +85,9 @@ class Args:
     """weak: the torque factor in [0, 1] (default 0.25); noisy: the std of the noise added to it (default 0.5)"""
     later_malfunctions: tuple[str, ...] = ()
     """more failures after the first, AGENT@EPISODE each (e.g. agent_3@12000): that leg fails too, same mode"""
+    at_failure: Literal["keep", "empty-memory", "empty-memory-and-optimizer"] = "keep"
+    """what the team keeps when a leg fails: everything, or an empty replay memory (learning waits until it again
+    holds --learning-starts transitions), or that and a fresh Adam (experiment.at_failure)"""
     detection: Literal["oracle", "behaviour", "return"] = "oracle"
     """who tells the team who failed: oracle (the paper's assumption), or detection.py's behaviour or return"""
     detection_threshold: float = 20.0
@@ -229,6 +232,7 @@ if __name__ == "__main__":
         default_name = f"{env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
         run = experiment.Run(__file__, CHECKPOINT_FORMAT, args, given, default_name, BRANCHABLE)
         args = run.args
+        experiment.check([(not run.team, "a team file (tools/team.py) keeps no critic: branch from a malfunction.pt")])
         env, eval_env = make_env(args), make_env(args)
         experiment.check(experiment.ant_rules(args, env.agents) + experiment.positive(args, ["actor_learning_rate"]))
         schedule = experiment.malfunction_schedule(args, env.agents)
@@ -263,6 +267,8 @@ if __name__ == "__main__":
     optimizers = {"actor": actor_optimizer, "critic": critic_optimizer}
     state = dict(nets=nets, optimizers=optimizers, memory=memory, monitor=monitor)  # what a checkpoint holds
     loop = run.restore(rng, **state)
+    if run.branched:  # the leg fails now: what the team keeps of its training
+        experiment.at_failure(args.at_failure, loop, memory, optimizers)
     if loop.failed:  # the legs fail as they did before the checkpoint (a branch's: now)
         experiment.fail_legs(loop, args, env, eval_env, loop.lock_angles)
     obs, _ = env.reset(seed=envs.episode_seed(args.seed, 0, loop.episode))
@@ -280,7 +286,8 @@ if __name__ == "__main__":
         obs, ep_return, loop.global_step = next_obs, ep_return + reward, loop.global_step + 1
 
         # ALGO LOGIC: learn (one shared minibatch of transitions for all agents)
-        if loop.global_step > args.learning_starts and loop.global_step % args.train_frequency == 0:
+        refilled = loop.global_step - loop.memory_emptied_at > args.learning_starts  # the warm-up, or its refill
+        if refilled and loop.global_step % args.train_frequency == 0:
             b = memory.batch(rng.integers(0, memory.size, args.batch_size), device)
             critic_obs = b["state"] if use_state else joint(b["obs"])
             with torch.no_grad():
@@ -330,6 +337,7 @@ if __name__ == "__main__":
             if loop.episode == at:
                 loop.phase, loop.failed = "after", loop.failed + [agent]
                 experiment.fail_legs(loop, args, env, eval_env)
+                experiment.at_failure(args.at_failure, loop, memory, optimizers)
         change = monitor.episode_end(loop.episode, ep_return, loop.global_step, memory)
         if change:  # the team is told (the oracle), or finds out (a detector's alarm)
             loop.named, alarm = change

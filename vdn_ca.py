@@ -71,6 +71,9 @@ class Args:
     """immobile: it acts idle (the paper's; it can be pushed); random: a random action; reversed: moves swapped"""
     later_malfunctions: tuple[str, ...] = ()
     """more failures after the first, AGENT@EPISODE each (e.g. blue@12000): that agent fails too, same mode"""
+    at_failure: Literal["keep", "empty-memory", "empty-memory-and-optimizer"] = "keep"
+    """what the team keeps when an agent fails: everything, or an empty replay memory (learning waits until it
+    again holds --batch-size transitions, as at the start), or that and a fresh Adam (experiment.at_failure)"""
     detection: Literal["oracle", "behaviour", "return"] = "oracle"
     """who tells the team: oracle (the schedule, the paper's assumption) or detection.py from what the team
     observes: behaviour (moves that do not do what they should) or return (a drop of the team return)"""
@@ -292,6 +295,7 @@ if __name__ == "__main__":
                 loop.phase, loop.failed = "after", loop.failed + ([agent] if agent else [])  # none: nobody
                 env.set_malfunction(loop.failed, args.malfunction_mode)
                 eval_env.set_malfunction(loop.failed, args.malfunction_mode)
+                experiment.at_failure(args.at_failure, loop, memory, optimizers)
         change = monitor.episode_end(loop.episode, float(episode_returns.sum()), loop.global_step)
         if change:  # the team is told (the oracle), or finds out (a detector's alarm)
             loop.named, alarm = change
