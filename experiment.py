@@ -5,7 +5,7 @@ reads top to bottom (Args, make_env, the networks, the method's functions, one f
 
     args, given = experiment.parse_args(Args)  # tyro's command line; a bad one is one `error:` line, exit 2
     with experiment.one_line_errors():  # a ValueError inside: `error: ...`, exit 2, nothing written
-        run = experiment.Run(__file__, CHECKPOINT_FORMAT, args, given, default_name)  # --resume, --branch-from
+        run = experiment.Run(__file__, CHECKPOINT_FORMAT, args, given, default_name)  # --resume (ant_experiment.Run)
         run.start(config)  # the lock, config.json, eval.jsonl, TensorBoard, signals
     loop = run.restore(rng, nets=..., optimizers=..., memory=..., monitor=...)  # the Loop, exactly resumed
     run.log_greedy(loop, rows); run.progress(loop, text); run.checkpoint(loop, rng, **state); run.finish(...)
@@ -33,16 +33,9 @@ import numpy as np
 import torch
 import tyro
 
-import envs
-
 PACKAGES = ("torch", "numpy", "tyro", "gymnasium", "pettingzoo", "mujoco", "gymnasium-robotics")
 SHELL_OPTIONS = {"resume", "run_name", "total_episodes", "checkpoint_every", "keep_checkpoint", "log_every"}
 SHELL_OPTIONS |= {"save_model", "track", "wandb_project_name", "wandb_entity", "cuda", "torch_threads"}  # resumable
-# Besides SHELL_OPTIONS and the script's own, what a branch of a trained team (--branch-from) may change
-BRANCHABLE = {"malfunction_agent", "malfunction_mode", "malfunction_strength", "later_malfunctions", "exp_name"}
-BRANCHABLE |= {"malfunction_checkpoint", "detection", "detection_threshold", "return_threshold", "branch_from"}
-BRANCHABLE |= {"at_failure"}
-TEAM_FILE = ("args", "loop", "nets", "joint_angles")  # what a branch point holds at least: tools/team.py's file
 STOP = []  # SIGTERM or Ctrl-C appends: the run checkpoints at the end of the episode, then exits with 130
 
 
@@ -107,19 +100,6 @@ def common_rules(args, agents, counts=()) -> list:
     return rules
 
 
-def malfunction_schedule(args, agents) -> list:
-    """The run's failures in time order, [(episode, agent), ...] (envs.malfunction_schedule of its options)."""
-    first, later = (args.malfunction_agent, args.malfunction_episode), args.later_malfunctions
-    return envs.malfunction_schedule(*first, later, agents, args.total_episodes)
-
-
-def fail_legs(loop, args, env, eval_env, lock_angles=None) -> None:
-    """The Ant's world: loop.failed's legs fail in both envs, a locked one held at lock_angles (default: now)."""
-    env.set_malfunction(loop.failed, args.malfunction_mode, lock_angles, args.malfunction_strength)
-    eval_env.set_malfunction(loop.failed, args.malfunction_mode, env.lock_angles, args.malfunction_strength)
-    loop.lock_angles = None if env.lock_angles is None else env.lock_angles.tolist()
-
-
 def at_failure(what: str, loop, memory, optimizers: dict) -> None:
     """What the team keeps when an agent fails (--at-failure). keep: everything. empty-memory: the replay
     memory is emptied, and learning waits until it holds the warm-up's transitions again (grid-world:
@@ -133,20 +113,6 @@ def at_failure(what: str, loop, memory, optimizers: dict) -> None:
     if what == "empty-memory-and-optimizer":
         for optimizer in optimizers.values():
             optimizer.state.clear()  # Adam makes a parameter's state anew at its next step
-
-
-def ant_rules(args, agents, counts=()) -> list:
-    """common_rules and those of the options the two Ant scripts share."""
-    counts = ("train_frequency", "eval_episodes", "test_episodes", "torch_threads", *counts)
-    rules = common_rules(args, agents, counts)
-    rules += [(0 < args.tau <= 1, "--tau must lie in (0, 1]")]
-    noise = args.exploration_noise
-    rules += [(math.isfinite(noise) and noise >= 0, "--exploration-noise must be a finite number >= 0")]
-    strength, mode = args.malfunction_strength, args.malfunction_mode
-    rules += [(strength is None or mode in ("weak", "noisy"), "--malfunction-strength applies to weak and noisy only")]
-    ok = strength is None or (0 <= strength <= 1 if mode == "weak" else 0 < strength < math.inf)
-    rules += [(ok, "--malfunction-strength must lie in [0, 1] for weak, be a finite number > 0 for noisy")]
-    return rules
 
 
 def provenance(script: str) -> dict:
@@ -191,24 +157,8 @@ class Loop:
     window: list = dataclasses.field(default_factory=list)  # the training returns since the last eval row
     window_loss: float = 0.0  # grid-world: the TD losses of those episodes' last updates, summed
     epsilon_origin: int = 0  # grid-world: the episode epsilon's decay (re)started at
-    lock_angles: list | None = None  # Ant: where locked legs are held (envs.py), to fail them again on resume
+    lock_angles: list | None = None  # Ant: where locked legs are held (ant_env.py), to fail them again on resume
     memory_emptied_at: int = 0  # Ant: the global step the replay memory was last emptied at (--at-failure)
-
-
-def grid_row(loop, agents, returns, length, consumed, epsilon) -> dict:
-    """The grid-world's greedy row of eval.jsonl: the greedy episode's rewards per agent, its length and who
-    consumed a resource, beside the training returns since the previous row (their mean per agent)."""
-    summed = np.zeros(len(agents))
-    for episode_return in loop.window:  # in episode order, as a running sum would add them
-        summed = summed + episode_return
-    train = dict(zip(agents, (summed / len(loop.window)).tolist(), strict=True))
-    returns = dict(zip(agents, returns.tolist(), strict=True))
-    row = dict(episode=loop.episode, global_step=loop.global_step, phase=loop.phase)
-    row |= dict(team_return=float(np.sum(list(returns.values()))), returns=returns)
-    row |= dict(train_team_return=sum(train.values()), train_returns=train, team_return_std=0.0, n_episodes=1)
-    return row | dict(
-        episode_length=length, consumed=dict(zip(agents, consumed.tolist(), strict=True)), epsilon=epsilon
-    )
 
 
 def load_checkpoint(path: str, script: str, fmt: int, needs=("args", "loop", "rng", "memory")) -> dict:
@@ -251,62 +201,49 @@ def take_lock(run_dir: str):
     return lock  # keep it referenced: closing the file frees the lock
 
 
-def copy_events_until(source_dir: str, run_dir: str, last_step: int) -> None:
-    """A branch shows the curves of the run it branched from up to the branch point, not beyond: copy the
-    source's TensorBoard events with step <= last_step."""
-    from tensorboard.backend.event_processing.event_file_loader import LegacyEventFileLoader
-    from tensorboard.summary.writer.event_file_writer import EventFileWriter
-
-    for name in sorted(os.listdir(source_dir)):
-        if name.startswith("events.out.tfevents."):
-            writer = EventFileWriter(run_dir, filename_suffix=".branch")
-            for event in LegacyEventFileLoader(os.path.join(source_dir, name)).Load():  # as written, not as tensors
-                if event.step <= last_step and not event.HasField("file_version"):
-                    writer.add_event(event)
-            writer.close()
-
-
 class Run:
     """A run folder runs/<name>/ and its files: lock, config.json, eval.jsonl (one JSON row per greedy
-    evaluation, test or alarm), TensorBoard events, checkpoint.pt, malfunction.pt, model.pt, summary.json.
+    evaluation, test or alarm), TensorBoard events, checkpoint.pt, model.pt, summary.json. A fresh run, or
+    --resume; the Ant scripts' ant_experiment.Run adds --branch-from."""
 
-    branchable: the script's options that a --branch-from may change besides BRANCHABLE."""
-
-    def __init__(self, script, fmt, args, given, default_name, branchable=()):
+    def __init__(self, script, fmt, args, given, default_name):
         name = args.run_name
         plain = name is None or (name not in ("", ".", "..") and os.path.basename(name) == name and "\\" not in name)
         check([(plain, f"--run-name must be a plain folder name inside runs/, got {name!r}")])
+        check([(name is None or name.isprintable(), f"--run-name must not hold control characters, got {name!r}")])
         check([(args.run_name or not args.resume, "--resume needs --run-name")])
         self.script, self.path, self.format = os.path.basename(script), os.path.abspath(script), fmt
         self.name = args.run_name or default_name
         self.dir = os.path.join("runs", self.name)
         self.checkpoint_path, self.eval_path = f"{self.dir}/checkpoint.pt", f"{self.dir}/eval.jsonl"
-        self.saved, self.branched, self.team, self.source_dir = None, False, False, self.dir
+        self.saved, self.source_dir = None, self.dir
         if args.resume:
             self.saved, args = self.load(self.checkpoint_path, args, given, SHELL_OPTIONS)
-            episode = self.saved["loop"]["episode"]
+            episode, length = self.saved["loop"]["episode"], self.length()
             check([(args.total_episodes > episode, f"--total-episodes must be above the checkpoint's {episode}")])
+            shorter = f"--total-episodes {args.total_episodes} would cut the run's {length} episodes short"
+            check([(args.total_episodes >= length, shorter + " (a resume may only extend a run)")])
         elif any(os.path.exists(os.path.join(self.dir, f)) for f in ("checkpoint.pt", "summary.json")):
             raise ValueError(f"{self.dir} already holds a run (continue it with --resume, or use another --run-name)")
-        elif getattr(args, "branch_from", None):  # the pre-malfunction training of another run, then this command
-            may_change = SHELL_OPTIONS | BRANCHABLE | set(branchable)
-            # --resume and --run-name describe this command, not the source's: a source resumed before its
-            # malfunction saved resume=True, and a branch that kept it would write no config.json
-            this_command = given | {"resume", "run_name"}
-            self.saved, args = self.load(args.branch_from, args, this_command, may_change, TEAM_FILE)
-            self.branched, self.source_dir = True, os.path.dirname(args.branch_from)
-            self.team = not any(k in self.saved for k in ("memory", "optimizers", "rng"))  # tools/team.py's file
-            needs = "empty-memory-and-optimizer"
-            fresh = not self.team or getattr(args, "at_failure", "keep") == needs
-            check(
-                [(fresh, f"{args.branch_from} is a team file (no memory or optimizer): it needs --at-failure {needs}")]
-            )
-        if self.saved:
-            with open(os.path.join(self.source_dir, "eval.jsonl")) as f:
-                self.eval_rows = f.readlines()[: self.saved["loop"]["eval_lines"]]  # later rows are redone
-            if len(self.eval_rows) < self.saved["loop"]["eval_lines"]:
-                raise ValueError(f"{self.source_dir}/eval.jsonl has fewer rows than its checkpoint recorded")
         self.args = args
+        self.eval_rows = self.kept_rows() if self.saved else []
+
+    def length(self) -> int:
+        """The episodes the run in this folder is to have: its summary.json's (a finished run, which may have been
+        extended since its checkpoint), else its checkpoint's."""
+        summary = os.path.join(self.dir, "summary.json")
+        if os.path.exists(summary):
+            with open(summary) as f:
+                return max(json.load(f)["total_episodes"], self.saved["args"]["total_episodes"])
+        return self.saved["args"]["total_episodes"]
+
+    def kept_rows(self) -> list[str]:
+        """The rows of the saved run's eval.jsonl that its checkpoint counted (later rows are redone)."""
+        with open(os.path.join(self.source_dir, "eval.jsonl")) as f:
+            rows = f.readlines()[: self.saved["loop"]["eval_lines"]]
+        if len(rows) < self.saved["loop"]["eval_lines"]:
+            raise ValueError(f"{self.source_dir}/eval.jsonl has fewer rows than its checkpoint recorded")
+        return rows
 
     def load(self, path, args, given, may_change, needs=("args", "loop", "rng", "memory")):
         """The checkpoint at path and the run's options: the saved ones, but for those given that may change."""
@@ -321,20 +258,23 @@ class Run:
         return ckpt, type(args)(**saved | {k: getattr(args, k) for k in given})
 
     def start(self, config: dict) -> None:
-        """Take the folder's lock; a fresh or branched run writes config.json (with its provenance) and starts
-        its eval.jsonl, a resumed one keeps the rows its checkpoint had; TensorBoard, W&B, signals."""
+        """Take the folder's lock; a fresh run writes config.json (with its provenance) and starts its eval.jsonl,
+        a resumed one keeps the rows its checkpoint had (open_folder); TensorBoard, W&B, signals (open_logs)."""
+        self.open_folder(config)
+        self.open_logs()
+
+    def open_folder(self, config: dict) -> None:
         self.lock = take_lock(self.dir)
-        args = self.args
-        if not args.resume:
-            config = dataclasses.asdict(args) | config | {"script": self.script, "run_name": self.name}
+        if not self.args.resume:
+            config = dataclasses.asdict(self.args) | config | {"script": self.script, "run_name": self.name}
             with open(os.path.join(self.dir, "config.json"), "w") as f:
                 json.dump(config | {"provenance": provenance(self.path)}, f, indent=2)
         with open(self.eval_path + ".tmp", "w") as f:
-            f.writelines(self.eval_rows if self.saved else [])  # a fresh start never builds on a stale log
+            f.writelines(self.eval_rows)  # a fresh start never builds on a stale log
         os.replace(self.eval_path + ".tmp", self.eval_path)
-        step = self.saved["loop"]["global_step"] if self.saved else None
-        if self.branched:
-            copy_events_until(self.source_dir, self.dir, step)
+
+    def open_logs(self) -> None:
+        args, step = self.args, self.saved["loop"]["global_step"] if self.saved else None
         if args.track:
             import wandb
 
@@ -353,33 +293,24 @@ class Run:
         self.start_time = time.time()
 
     def restore(self, rng: np.random.Generator, **state) -> Loop:
-        """The loop state, the RNGs and every object's state from the checkpoint (a branch's: malfunction.pt);
-        a fresh run's new loop state."""
+        """The loop state, the RNGs and every object's state from the checkpoint; a fresh run's new loop state."""
         self.start_step = self.start_episode = 0
         if self.saved is None:
             return Loop()
-        if self.team:  # a team file holds the acting network only: the target starts as it, the rest afresh
-            (acting,) = self.saved["nets"].values()  # (the memory empty, Adam new, the RNGs seeded by --seed)
-            for net in state["nets"].values():
-                net.load_state_dict(acting)
-        else:
-            for key, objects in state.items():  # e.g. nets={"qf": qf, ...}, memory=memory
-                for name, obj in objects.items() if isinstance(objects, dict) else [(None, objects)]:
-                    obj.load_state_dict(self.saved[key] if name is None else self.saved[key][name])
-            rng.bit_generator.state = self.saved["rng"]["numpy"]
-            torch.set_rng_state(self.saved["rng"]["torch"])
-            if torch.cuda.is_available() and self.saved["rng"]["cuda"] is not None:
-                torch.cuda.set_rng_state_all(self.saved["rng"]["cuda"])
+        self.load_state(rng, **state)
         loop = Loop(**self.saved["loop"])
-        if self.branched:  # malfunction.pt was written just before the leg failed: it fails now, where it stood
-            loop.phase, loop.failed = "after", [self.args.malfunction_agent]
-            loop.lock_angles = self.saved["joint_angles"][self.args.malfunction_agent]
-        # The rest of the checkpoint's episode end: a branch's team is told of the failure now (the oracle), or
-        # watches from its first step (a detector's refit); after a resume's checkpoint nothing is left to do.
-        change = state["monitor"].episode_end(loop.episode, None, loop.global_step, state["memory"])
-        loop.named = change[0] if change else loop.named
         self.start_step, self.start_episode = loop.global_step, loop.episode
         return loop
+
+    def load_state(self, rng: np.random.Generator, **state) -> None:
+        """Every object's state (e.g. nets={"qf": qf, ...}, memory=memory) and the RNGs, from the checkpoint."""
+        for key, objects in state.items():
+            for name, obj in objects.items() if isinstance(objects, dict) else [(None, objects)]:
+                obj.load_state_dict(self.saved[key] if name is None else self.saved[key][name])
+        rng.bit_generator.state = self.saved["rng"]["numpy"]
+        torch.set_rng_state(self.saved["rng"]["torch"])
+        if torch.cuda.is_available() and self.saved["rng"]["cuda"] is not None:
+            torch.cuda.set_rng_state_all(self.saved["rng"]["cuda"])
 
     def wall_time(self, loop) -> float:
         return loop.wall_time_s + time.time() - self.start_time
@@ -406,11 +337,6 @@ class Run:
         self.log_rows(loop, [{"kind": "alarm", "phase": loop.phase} | alarm])
         self.scalars({"detection/alarm_episode": loop.episode}, loop.global_step)
         print(f"episode {loop.episode}: the detector names {alarm['agent']}", flush=True)
-
-    def save_branch_point(self, loop, rng, env, **state) -> None:
-        """malfunction.pt, just before the leg fails: every agent's joint angles, so that a branch may lock any."""
-        joint_angles = {a: None if (v := env.joint_angles(a)) is None else v.tolist() for a in env.agents}
-        self.save("malfunction.pt", loop, rng, {"joint_angles": joint_angles}, **state)
 
     def scalars(self, values: dict, step: int) -> None:
         for tag, value in values.items():

@@ -131,11 +131,8 @@ def open_seed(module, args, given, seed: int, stamp: int) -> Seed | None:
     run = experiment.Run(module.__file__, module.CHECKPOINT_FORMAT, seed_args, given | PER_SEED, name)
     env, eval_env = module.make_env(run.args), module.make_env(run.args)
     module.check_args(run.args, env.possible_agents)
-    schedule = experiment.malfunction_schedule(run.args, env.possible_agents)
-    a = run.args
-    monitor = detection.monitor(
-        a.detection, schedule, env.possible_agents, a.detection_threshold, a.return_threshold, (env.n_rows, env.n_cols)
-    )
+    schedule = envs.malfunction_schedule(run.args, env.possible_agents)
+    monitor = detection.monitor(run.args, schedule, env.possible_agents, (env.n_rows, env.n_cols))
     return Seed(run, env, eval_env, monitor)
 
 
@@ -160,7 +157,7 @@ if __name__ == "__main__":
             other = sorted(k for k, v in shared.items() if vars(s.run.args)[k] != v)
             experiment.check([(not other, f"{s.run.dir} was run with other options: {', '.join(other)}")])
         env, agents = seeds[0].env, seeds[0].env.possible_agents
-        schedule = experiment.malfunction_schedule(args, agents)
+        schedule = envs.malfunction_schedule(args, agents)
         planned = [a for _, a in schedule if a]
         method, config = method_config(module, args, agents, schedule)
         for s in seeds:
@@ -195,13 +192,15 @@ if __name__ == "__main__":
                 args.start_e, args.end_e, args.exploration_episodes, s.loop.episode - s.loop.epsilon_origin
             )
             s.obs = s.env.reset_array(seed=envs.episode_seed(s.run.args.seed, 0, s.loop.episode))
-            s.episode_returns, s.running = np.zeros(n_agents), True
+            s.episode_returns = np.zeros(n_agents)
+            s.running = True
         with torch.no_grad():
             acting = stack([s.q_network for s in active])  # the weights are fixed during the episode
         while any(s.running for s in active):
             for s in active:  # each seed's own draws, in the one-seed script's order
                 if s.running:
-                    s.explore, s.actions = s.rng.random(n_agents) < s.epsilon, s.rng.integers(n_actions, size=n_agents)
+                    s.explore = s.rng.random(n_agents) < s.epsilon
+                    s.actions = s.rng.integers(n_actions, size=n_agents)
             greedy = [None] * len(active)
             if any(s.running and not s.explore.all() for s in active):
                 with torch.inference_mode():
@@ -215,11 +214,9 @@ if __name__ == "__main__":
                 done = terminated or (truncated and not args.bootstrap_truncated)
                 s.memory.add(obs=s.obs, actions=actions, rewards=rewards, next_obs=next_obs, dones=done)
                 s.monitor.step(s.obs, actions, next_obs)
-                s.obs, s.episode_returns, s.loop.global_step = (
-                    next_obs,
-                    s.episode_returns + rewards,
-                    s.loop.global_step + 1,
-                )
+                s.obs = next_obs
+                s.episode_returns = s.episode_returns + rewards
+                s.loop.global_step += 1
                 s.running = not (terminated or truncated)
         for s in active:
             s.loop.episode += 1
@@ -257,35 +254,39 @@ if __name__ == "__main__":
                 losses.sum().backward()  # each seed's weights get the gradient of their own loss
                 optimizer.step()
             for s, loss in zip(learners, losses.tolist(), strict=True):
-                s.loop.window_loss, s.loop.n_updates = (
-                    s.loop.window_loss + loss,
-                    s.loop.n_updates + args.train_iterations,
-                )
+                s.loop.window_loss += loss
+                s.loop.n_updates += args.train_iterations
 
         stop = bool(experiment.STOP)  # SIGTERM or Ctrl-C, read once a round: every seed saves, or none
         for s in active:  # the one-seed script's episode end, seed by seed
             loop, seed = s.loop, s.run.args.seed
             if loop.episode % args.target_network_frequency == 0:
                 s.target_network.load_state_dict(s.q_network.state_dict())
-            kinds = ["eval"] * (loop.episode % args.eval_every == 0)
-            kinds += ["test"] * (loop.episode in (*[e for e, _ in schedule], args.total_episodes))
+            kinds = []
+            if loop.episode % args.eval_every == 0:
+                kinds.append("eval")
+            if loop.episode in (*[e for e, _ in schedule], args.total_episodes):
+                kinds.append("test")
             if kinds:
                 returns, length, consumed = envs.greedy_episode(
                     s.eval_env,
                     lambda o, net=s.q_network: module.greedy_actions(net, o, device),
                     seed=envs.episode_seed(seed, 1, loop.episode),
                 )
-                row = experiment.grid_row(loop, agents, returns, length, consumed, s.epsilon)
+                row = envs.grid_row(loop, agents, returns, length, consumed, s.epsilon)
                 s.run.log_greedy(loop, [{"kind": kind} | row for kind in kinds])
                 scalars = {"charts/episodic_return": row["train_team_return"], "charts/epsilon": s.epsilon}
                 scalars |= {f"charts/episodic_return_{a}": r for a, r in row["train_returns"].items()}
                 scalars |= {"losses/td_loss": loop.window_loss / len(loop.window)}
                 s.run.scalars(scalars | {f"eval/return_{a}": r for a, r in row["returns"].items()}, loop.global_step)
-                loop.window, loop.window_loss, s.last_row = [], 0.0, row
+                loop.window = []
+                loop.window_loss = 0.0
+                s.last_row = row
 
             for at, agent in schedule:  # the world: an agent breaks down
                 if loop.episode == at:
-                    loop.phase, loop.failed = "after", loop.failed + ([agent] if agent else [])
+                    loop.phase = "after"
+                    loop.failed = loop.failed + ([agent] if agent else [])
                     s.env.set_malfunction(loop.failed, args.malfunction_mode)
                     s.eval_env.set_malfunction(loop.failed, args.malfunction_mode)
                     experiment.at_failure(args.at_failure, loop, s.memory, {"q_network": s.optimizer})

@@ -8,8 +8,8 @@ CA-MQF: Q_tot = sum_j c_j Q_j with c the relational graph's column sums, switche
     python iqf_mqf_ca.py --algo ca-mqf                      # the paper's run: 60000 episodes
     python iqf_mqf_ca.py --algo iqf --total-episodes 4000 --malfunction-episode 2000 --test-episodes 500
 
-Read Args, the networks and the method's functions, then the loop under __main__; experiment.py is the
-shell (run folder, checkpoints, logs, --branch-from), detection.py tells the team who failed.
+Read Args, the networks and the method's functions, then the loop under __main__; experiment.py and
+ant_experiment.py are the shell (run folder, checkpoints, logs, --branch-from), ant_detection.py tells who failed.
 """
 
 import itertools
@@ -23,10 +23,12 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-import detection
+import ant_detection
+import ant_env
+import ant_experiment
 import envs
 import experiment
-from buffers import JointReplayMemory
+from ant_buffers import JointReplayMemory
 from relational import graph_now, graph_sequence
 
 
@@ -87,7 +89,7 @@ class Args:
     at_failure: Literal["keep", "empty-memory", "empty-memory-and-optimizer"] = "keep"
     """what the team keeps when a leg fails: everything, an empty memory, or that and a fresh Adam (experiment.py)"""
     detection: Literal["oracle", "behaviour", "return"] = "oracle"
-    """who tells the team who failed: oracle (the paper's assumption), or detection.py's behaviour or return"""
+    """who tells the team who failed: oracle (the paper's assumption), or ant_detection.py's behaviour or return"""
     detection_threshold: float = 20.0
     """the behaviour detector's CUSUM threshold [chosen offline on seed 2: docs/detection.md]"""
     return_threshold: float = 30.0
@@ -133,8 +135,8 @@ class Args:
     huber_delta: float = 1.0
     """the Huber loss's delta: quadratic for |TD error| <= delta, linear beyond"""
     target_value: Literal["max", "top-mean"] = "top-mean"
-    """V(s'): top-mean, the mean of the target's top --top-fraction of the sampled actions' values (the authors'
-    quantile; with max, Q ran away after the failure: docs/continuous.md), or max, their maximum (the paper's text)"""
+    """V(s'): top-mean, the mean of the top --top-fraction of the sampled actions' target values (the authors'
+    quantile; with max, Q ran away after the failure: docs/continuous.md), or max, their maximum (the paper's)"""
     top_fraction: float | None = None
     """with --target-value top-mean: the share of sampled actions averaged (None: 1% for mqf and ca-mqf, the
     authors' quantile; 10% for iqf, whose Q ran away with 1% [inferred]: docs/continuous.md)"""
@@ -143,12 +145,8 @@ class Args:
 
 
 SCRIPT, CHECKPOINT_FORMAT = os.path.basename(__file__), 4  # a checkpoint of another script or format is refused
-BRANCHABLE = {"algo", "relational_graph", "target_value", "top_fraction"}  # besides experiment.BRANCHABLE
+BRANCHABLE = {"algo", "relational_graph", "target_value", "top_fraction"}  # besides ant_experiment.BRANCHABLE
 METHODS = {"iqf": "IQF", "mqf": "MQF", "ca-mqf": "CA-MQF"}
-
-
-def make_env(args: Args) -> envs.MaMuJoCoTeam:
-    return envs.make_ant(args.scenario, args.agent_conf, args.agent_obsk, max_episode_steps=args.max_episode_steps)
 
 
 @torch.no_grad()
@@ -283,20 +281,19 @@ if __name__ == "__main__":
     with experiment.one_line_errors():
         env_id = f"{args.scenario}-{args.agent_conf}"
         default_name = f"{env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-        run = experiment.Run(__file__, CHECKPOINT_FORMAT, args, given, default_name, BRANCHABLE)
+        run = ant_experiment.Run(__file__, CHECKPOINT_FORMAT, args, given, default_name, BRANCHABLE)
         if run.branched and (run.saved["args"]["algo"] == "iqf") != (run.args.algo == "iqf"):
             raise ValueError("a branch may switch between mqf and ca-mqf only (IQF trains differently before)")
         args = run.args
-        env, eval_env = make_env(args), make_env(args)
+        env, eval_env = ant_env.make_env(args), ant_env.make_env(args)
         if args.top_fraction is None:  # IQF's every agent bootstraps on its own max: it needs the softer one
             args.top_fraction = 0.1 if args.algo == "iqf" else 0.01
         top = [(0 < args.top_fraction <= 1, "--top-fraction must lie in (0, 1]")]
-        experiment.check(experiment.ant_rules(args, env.agents, ("rank", "n_action_samples")) + top)
-        schedule = experiment.malfunction_schedule(args, env.agents)
+        experiment.check(ant_experiment.ant_rules(args, env.agents, ("rank", "n_action_samples")) + top)
+        schedule = envs.malfunction_schedule(args, env.agents)
         planned = [agent for _, agent in schedule]
         graph_sequence(args.relational_graph, env.agents, planned)  # a bad graph is refused before anything is written
-        thresholds = args.detection_threshold, args.return_threshold
-        monitor = detection.monitor(args.detection, schedule, env.agents, *thresholds)
+        monitor = ant_detection.monitor(args, schedule, env.agents)
         run.start({"method": METHODS[args.algo], "env_id": env_id, "agents": list(env.agents)})
 
     np.random.seed(args.seed)
@@ -317,10 +314,12 @@ if __name__ == "__main__":
     nets, optimizers = {"qf": qf, "target": target}, {"qf": optimizer}
     state = dict(nets=nets, optimizers=optimizers, memory=memory, monitor=monitor)  # what a checkpoint holds
     loop = run.restore(rng, **state)
-    if run.branched:  # the leg fails now: what the team keeps of its training
-        experiment.at_failure(args.at_failure, loop, memory, optimizers)
+    if run.branched:  # the branch point's episode end goes on: the team is told (oracle) or refits (detector)
+        change = monitor.episode_end(loop.episode, None, loop.global_step, memory)
+        loop.named = change[0] if change else loop.named
+        experiment.at_failure(args.at_failure, loop, memory, optimizers)  # the leg fails now: what the team keeps
     if loop.failed:  # the legs fail as they did before the checkpoint (a branch's: now)
-        experiment.fail_legs(loop, args, env, eval_env, loop.lock_angles)
+        ant_env.fail_legs(loop, args, env, eval_env, loop.lock_angles)
     mixing = mixing_weights(args.algo, graph_now(args.relational_graph, env.agents, loop.named, planned), device)
     obs, _ = env.reset(seed=envs.episode_seed(args.seed, 0, loop.episode))
     ep_return = 0.0
@@ -333,7 +332,9 @@ if __name__ == "__main__":
         next_obs, reward, terminated, truncated, _ = env.step(actions)
         memory.add(obs, actions, reward, next_obs, terminated)  # a truncated episode still bootstraps
         monitor.step(obs, actions, next_obs)
-        obs, ep_return, loop.global_step = next_obs, ep_return + reward, loop.global_step + 1
+        obs = next_obs
+        ep_return += reward
+        loop.global_step += 1
 
         # ALGO LOGIC: learn (one shared minibatch of transitions for all agents)
         refilled = loop.global_step - loop.memory_emptied_at > args.learning_starts  # the warm-up, or its refill
@@ -359,28 +360,28 @@ if __name__ == "__main__":
         if not (terminated or truncated):
             continue
 
-        # The episode's end: greedy rows (on their own RNG streams, so training is not perturbed), the malfunction,
-        # what the team learns of it, the progress line and checkpoints.
+        # The episode's end: greedy rows (own RNG streams: training is not perturbed), the failure, the monitor, logs
         loop.episode += 1
         loop.window.append(ep_return)
         run.scalars({"charts/episodic_return": ep_return}, loop.global_step)
-        kinds = [("eval", args.eval_episodes, 1)] * (loop.episode % args.eval_every == 0)
-        kinds += [("test", args.test_episodes, 2)] * (loop.episode in (*[e for e, _ in schedule], args.total_episodes))
+        kinds = []
+        if loop.episode % args.eval_every == 0:
+            kinds.append(("eval", args.eval_episodes, 1))
+        if loop.episode in (*[e for e, _ in schedule], args.total_episodes):
+            kinds.append(("test", args.test_episodes, 2))
         for kind, n_episodes, stream in kinds:
             generator = torch.Generator(device).manual_seed(envs.episode_seed(args.seed, stream, loop.episode))
             policy = lambda o, g=generator: act(qf, basis, o, args.n_action_samples, g)  # noqa: E731
-            row = {"kind": kind, "episode": loop.episode, "global_step": loop.global_step, "phase": loop.phase}
-            row |= envs.evaluate_team(eval_env, policy, n_episodes, args.seed, stream)
-            row["train_team_return"] = float(np.mean(loop.window)) if loop.window else None
-            run.log_greedy(loop, [row])
+            run.log_greedy(loop, [ant_env.greedy_row(kind, loop, eval_env, policy, n_episodes, args.seed, stream)])
         if loop.episode % args.eval_every == 0 or loop.episode == args.malfunction_episode:
             loop.window = []
         if loop.episode == args.malfunction_episode and args.malfunction_checkpoint:  # where branches part ways
             run.save_branch_point(loop, rng, env, **state)
         for at, agent in schedule:  # the world: a leg breaks (a locked one where it is now)
             if loop.episode == at:
-                loop.phase, loop.failed = "after", loop.failed + [agent]
-                experiment.fail_legs(loop, args, env, eval_env)
+                loop.phase = "after"
+                loop.failed = loop.failed + [agent]
+                ant_env.fail_legs(loop, args, env, eval_env)
                 experiment.at_failure(args.at_failure, loop, memory, optimizers)
         change = monitor.episode_end(loop.episode, ep_return, loop.global_step, memory)
         if change:  # the team is told (the oracle), or finds out (a detector's alarm)
@@ -394,7 +395,6 @@ if __name__ == "__main__":
         obs, _ = env.reset(seed=envs.episode_seed(args.seed, 0, loop.episode))
         ep_return = 0.0
 
-    model = {"nets": {"qf": qf.state_dict()}, "lock_angles": loop.lock_angles}
-    run.finish(loop, METHODS[args.algo], env_id, model)
+    run.finish(loop, METHODS[args.algo], env_id, {"nets": {"qf": qf.state_dict()}, "lock_angles": loop.lock_angles})
     env.close()
     eval_env.close()

@@ -5,13 +5,14 @@ centralized critic Q_i(o_1..o_n, a_1..a_n) (3x256 ReLU) that sees all agents' ob
 global state) and actions. All critics regress on the one shared team reward:
     y = r + gamma (1 - terminated) Q_i'(o', mu_1'(o_1')..mu_n'(o_n'))
 and actor i ascends Q_i(o, a_1..mu_i(o_i)..a_n), the other agents' actions taken from the replay batch.
-Nothing is told about the malfunction: the agents must adapt from the reward alone.
+MADDPG has no relational graph: what the team is told of the malfunction (the oracle, or --detection's alarm,
+logged) changes nothing it learns; the agents must adapt from the reward alone.
 
     python maddpg.py                                         # the paper's run: 60000 episodes
     python maddpg.py --total-episodes 4000 --malfunction-episode 2000 --test-episodes 500
 
-Read Args, the networks and the method's functions, then the loop under __main__; experiment.py is the
-shell (run folder, checkpoints, logs, --branch-from), detection.py tells the team who failed.
+Read Args, the networks and the method's functions, then the loop under __main__; experiment.py and
+ant_experiment.py are the shell (run folder, checkpoints, logs, --branch-from), ant_detection.py tells who failed.
 """
 
 import math
@@ -25,10 +26,12 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-import detection
+import ant_detection
+import ant_env
+import ant_experiment
 import envs
 import experiment
-from buffers import JointReplayMemory
+from ant_buffers import JointReplayMemory
 
 
 @dataclass
@@ -89,7 +92,7 @@ class Args:
     """what the team keeps when a leg fails: everything, or an empty replay memory (learning waits until it again
     holds --learning-starts transitions), or that and a fresh Adam (experiment.at_failure)"""
     detection: Literal["oracle", "behaviour", "return"] = "oracle"
-    """who tells the team who failed: oracle (the paper's assumption), or detection.py's behaviour or return"""
+    """who names the failed leg (logged; MADDPG learns the same): oracle, or ant_detection.py's behaviour or return"""
     detection_threshold: float = 20.0
     """the behaviour detector's CUSUM threshold [chosen offline on seed 2: docs/detection.md]"""
     return_threshold: float = 30.0
@@ -134,12 +137,8 @@ class Args:
 
 
 SCRIPT, CHECKPOINT_FORMAT = os.path.basename(__file__), 4  # a checkpoint of another script or format is refused
-BRANCHABLE = set()  # besides experiment.BRANCHABLE
+BRANCHABLE = set()  # besides ant_experiment.BRANCHABLE
 METHOD = "MADDPG"
-
-
-def make_env(args: Args) -> envs.MaMuJoCoTeam:
-    return envs.make_ant(args.scenario, args.agent_conf, args.agent_obsk, max_episode_steps=args.max_episode_steps)
 
 
 @torch.no_grad()
@@ -230,15 +229,14 @@ if __name__ == "__main__":
     with experiment.one_line_errors():
         env_id = f"{args.scenario}-{args.agent_conf}"
         default_name = f"{env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-        run = experiment.Run(__file__, CHECKPOINT_FORMAT, args, given, default_name, BRANCHABLE)
+        run = ant_experiment.Run(__file__, CHECKPOINT_FORMAT, args, given, default_name, BRANCHABLE)
         args = run.args
         experiment.check([(not run.team, "a team file (tools/team.py) keeps no critic: branch from a malfunction.pt")])
-        env, eval_env = make_env(args), make_env(args)
-        experiment.check(experiment.ant_rules(args, env.agents) + experiment.positive(args, ["actor_learning_rate"]))
-        schedule = experiment.malfunction_schedule(args, env.agents)
-        monitor = detection.monitor(
-            args.detection, schedule, env.agents, args.detection_threshold, args.return_threshold
-        )
+        env, eval_env = ant_env.make_env(args), ant_env.make_env(args)
+        positive = experiment.positive(args, ["actor_learning_rate"])
+        experiment.check(ant_experiment.ant_rules(args, env.agents) + positive)
+        schedule = envs.malfunction_schedule(args, env.agents)
+        monitor = ant_detection.monitor(args, schedule, env.agents)
         run.start({"method": METHOD, "env_id": env_id, "agents": list(env.agents)})
 
     np.random.seed(args.seed)
@@ -267,10 +265,12 @@ if __name__ == "__main__":
     optimizers = {"actor": actor_optimizer, "critic": critic_optimizer}
     state = dict(nets=nets, optimizers=optimizers, memory=memory, monitor=monitor)  # what a checkpoint holds
     loop = run.restore(rng, **state)
-    if run.branched:  # the leg fails now: what the team keeps of its training
-        experiment.at_failure(args.at_failure, loop, memory, optimizers)
+    if run.branched:  # the branch point's episode end goes on: the team is told (oracle) or refits (detector)
+        change = monitor.episode_end(loop.episode, None, loop.global_step, memory)
+        loop.named = change[0] if change else loop.named
+        experiment.at_failure(args.at_failure, loop, memory, optimizers)  # the leg fails now: what the team keeps
     if loop.failed:  # the legs fail as they did before the checkpoint (a branch's: now)
-        experiment.fail_legs(loop, args, env, eval_env, loop.lock_angles)
+        ant_env.fail_legs(loop, args, env, eval_env, loop.lock_angles)
     obs, _ = env.reset(seed=envs.episode_seed(args.seed, 0, loop.episode))
     ep_return = 0.0
     while loop.episode < args.total_episodes:
@@ -283,7 +283,9 @@ if __name__ == "__main__":
         next_obs, reward, terminated, truncated, _ = env.step(actions)
         memory.add(obs, actions, reward, next_obs, terminated, state_now, env.state() if use_state else None)
         monitor.step(obs, actions, next_obs)
-        obs, ep_return, loop.global_step = next_obs, ep_return + reward, loop.global_step + 1
+        obs = next_obs
+        ep_return += reward
+        loop.global_step += 1
 
         # ALGO LOGIC: learn (one shared minibatch of transitions for all agents)
         refilled = loop.global_step - loop.memory_emptied_at > args.learning_starts  # the warm-up, or its refill
@@ -316,27 +318,27 @@ if __name__ == "__main__":
         if not (terminated or truncated):
             continue
 
-        # The episode's end: greedy rows (on their own RNG streams, so training is not perturbed), the malfunction,
-        # what the team learns of it, the progress line and checkpoints.
+        # The episode's end: greedy rows (own RNG streams: training is not perturbed), the failure, the monitor, logs
         loop.episode += 1
         loop.window.append(ep_return)
         run.scalars({"charts/episodic_return": ep_return}, loop.global_step)
-        kinds = [("eval", args.eval_episodes, 1)] * (loop.episode % args.eval_every == 0)
-        kinds += [("test", args.test_episodes, 2)] * (loop.episode in (*[e for e, _ in schedule], args.total_episodes))
+        kinds = []
+        if loop.episode % args.eval_every == 0:
+            kinds.append(("eval", args.eval_episodes, 1))
+        if loop.episode in (*[e for e, _ in schedule], args.total_episodes):
+            kinds.append(("test", args.test_episodes, 2))
         for kind, n_episodes, stream in kinds:
             policy = lambda o: act(actor, o)  # noqa: E731
-            row = {"kind": kind, "episode": loop.episode, "global_step": loop.global_step, "phase": loop.phase}
-            row |= envs.evaluate_team(eval_env, policy, n_episodes, args.seed, stream)
-            row["train_team_return"] = float(np.mean(loop.window)) if loop.window else None
-            run.log_greedy(loop, [row])
+            run.log_greedy(loop, [ant_env.greedy_row(kind, loop, eval_env, policy, n_episodes, args.seed, stream)])
         if loop.episode % args.eval_every == 0 or loop.episode == args.malfunction_episode:
             loop.window = []
         if loop.episode == args.malfunction_episode and args.malfunction_checkpoint:  # where branches part ways
             run.save_branch_point(loop, rng, env, **state)
         for at, agent in schedule:  # the world: a leg breaks (a locked one where it is now)
             if loop.episode == at:
-                loop.phase, loop.failed = "after", loop.failed + [agent]
-                experiment.fail_legs(loop, args, env, eval_env)
+                loop.phase = "after"
+                loop.failed = loop.failed + [agent]
+                ant_env.fail_legs(loop, args, env, eval_env)
                 experiment.at_failure(args.at_failure, loop, memory, optimizers)
         change = monitor.episode_end(loop.episode, ep_return, loop.global_step, memory)
         if change:  # the team is told (the oracle), or finds out (a detector's alarm)
@@ -348,7 +350,6 @@ if __name__ == "__main__":
         obs, _ = env.reset(seed=envs.episode_seed(args.seed, 0, loop.episode))
         ep_return = 0.0
 
-    nets = {"actor": actor.state_dict(), "critic": critic.state_dict()}
     model = {"nets": {"actor": actor.state_dict(), "critic": critic.state_dict()}, "lock_angles": loop.lock_angles}
     run.finish(loop, METHOD, env_id, model)
     env.close()

@@ -201,7 +201,7 @@ if __name__ == "__main__":
         env, eval_env = make_env(args), make_env(args)
         agents = env.possible_agents
         check_args(args, agents)
-        schedule = experiment.malfunction_schedule(args, agents)
+        schedule = envs.malfunction_schedule(args, agents)
         planned = [a for _, a in schedule if a]
         # ALGO LOGIC: the relational graphs: healthy, then after each failure the team knows of
         method = "VDN" if args.relational_graph in ("vdn", "none") else "CA-VDN"
@@ -210,10 +210,7 @@ if __name__ == "__main__":
         config = {"method": method, "env_id": "gridworld", "agents": agents}
         config |= {f"{p}_graph": g.describe() for p, g in zip(phases, graphs, strict=True)}
         config |= {f"{p}_coefficients": g.coefficients.tolist() for p, g in zip(phases, graphs, strict=True)}
-        grid = (env.n_rows, env.n_cols)
-        monitor = detection.monitor(
-            args.detection, schedule, agents, args.detection_threshold, args.return_threshold, grid
-        )
+        monitor = detection.monitor(args, schedule, agents, (env.n_rows, env.n_cols))
         run.start(config)
 
     np.random.seed(args.seed)
@@ -249,7 +246,9 @@ if __name__ == "__main__":
             done = terminated or (truncated and not args.bootstrap_truncated)
             memory.add(obs=obs, actions=actions, rewards=rewards, next_obs=next_obs, dones=done)
             monitor.step(obs, actions, next_obs)
-            obs, episode_returns, loop.global_step = next_obs, episode_returns + rewards, loop.global_step + 1
+            obs = next_obs
+            episode_returns = episode_returns + rewards
+            loop.global_step += 1
             if terminated or truncated:
                 break
         loop.episode += 1
@@ -269,30 +268,37 @@ if __name__ == "__main__":
                 optimizer.zero_grad()
                 loss.backward()
                 optimizer.step()
-            loop.window_loss, loop.n_updates = loop.window_loss + loss.item(), loop.n_updates + args.train_iterations
+            loop.window_loss += loss.item()
+            loop.n_updates += args.train_iterations
         if loop.episode % args.target_network_frequency == 0:
             target_network.load_state_dict(q_network.state_dict())
 
         # Greedy rows: "eval" every --eval-every episodes, "test" at each malfunction and at the end.
-        kinds = ["eval"] * (loop.episode % args.eval_every == 0)
-        kinds += ["test"] * (loop.episode in (*[e for e, _ in schedule], args.total_episodes))
+        kinds = []
+        if loop.episode % args.eval_every == 0:
+            kinds.append("eval")
+        if loop.episode in (*[e for e, _ in schedule], args.total_episodes):
+            kinds.append("test")
         if kinds:
             returns, length, consumed = envs.greedy_episode(
                 eval_env,
                 lambda o: greedy_actions(q_network, o, device),
                 seed=envs.episode_seed(args.seed, 1, loop.episode),
             )
-            row = experiment.grid_row(loop, agents, returns, length, consumed, epsilon)
+            row = envs.grid_row(loop, agents, returns, length, consumed, epsilon)
             run.log_greedy(loop, [{"kind": kind} | row for kind in kinds])
             scalars = {"charts/episodic_return": row["train_team_return"], "charts/epsilon": epsilon}
             scalars |= {f"charts/episodic_return_{a}": r for a, r in row["train_returns"].items()}
             scalars |= {"losses/td_loss": loop.window_loss / len(loop.window)}
             run.scalars(scalars | {f"eval/return_{a}": r for a, r in row["returns"].items()}, loop.global_step)
-            loop.window, loop.window_loss, last_row = [], 0.0, row
+            loop.window = []
+            loop.window_loss = 0.0
+            last_row = row
 
         for at, agent in schedule:  # the world: an agent breaks down
             if loop.episode == at:
-                loop.phase, loop.failed = "after", loop.failed + ([agent] if agent else [])  # none: nobody
+                loop.phase = "after"
+                loop.failed = loop.failed + ([agent] if agent else [])  # none: nobody
                 env.set_malfunction(loop.failed, args.malfunction_mode)
                 eval_env.set_malfunction(loop.failed, args.malfunction_mode)
                 experiment.at_failure(args.at_failure, loop, memory, optimizers)

@@ -2,8 +2,8 @@
 
     python bench/timed_run.py split.json iqf_mqf_ca.py --algo mqf --total-episodes 40 ...
 
-The script runs unchanged, in this process, with envs.MaMuJoCoTeam.step / envs.GridWorld.step_array (the
-env) and envs.evaluate_team / envs.greedy_episode (greedy evaluation and tests, env steps included) wrapped
+The script runs unchanged, in this process, with ant_env.MaMuJoCoTeam.step / envs.GridWorld.step_array (the
+env) and ant_env.evaluate_team / envs.greedy_episode (greedy evaluation and tests, env steps included) wrapped
 in perf_counter timers; everything else of the training loop (acting, learning, logging, checkpoints) is the
 rest. split.json gets {"env_s", "eval_s", "rest_s", "wall_s"} and the run's summary.json; the scripts
 themselves carry no timers (the timing split moved here from their summary.json).
@@ -18,6 +18,7 @@ import time
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
+import ant_env  # noqa: E402
 import envs  # noqa: E402
 
 TIMERS = {"env_s": 0.0, "eval_s": 0.0}
@@ -44,9 +45,9 @@ if __name__ == "__main__":
         print("error: usage: python bench/timed_run.py OUT.json SCRIPT [options...]", file=sys.stderr)
         sys.exit(2)
     out, script, options = sys.argv[1], os.path.join(ROOT, sys.argv[2]), sys.argv[3:]
-    envs.MaMuJoCoTeam.step = timed(envs.MaMuJoCoTeam.step, "env_s")
+    ant_env.MaMuJoCoTeam.step = timed(ant_env.MaMuJoCoTeam.step, "env_s")
     envs.GridWorld.step_array = timed(envs.GridWorld.step_array, "env_s")
-    envs.evaluate_team = timed(envs.evaluate_team, "eval_s")
+    ant_env.evaluate_team = timed(ant_env.evaluate_team, "eval_s")
     envs.greedy_episode = timed(envs.greedy_episode, "eval_s")
     sys.argv = [script, *options]
     try:

@@ -6,10 +6,12 @@ import math
 import os
 import subprocess
 import sys
+import types
 
 import numpy as np
 import pytest
 
+import ant_detection
 import detection
 import envs
 
@@ -98,9 +100,9 @@ def test_the_return_detector_sees_a_small_drop_despite_rare_very_bad_episodes():
 
 
 def test_the_detector_state_survives_a_checkpoint():
-    d = detection.Detector("behaviour", list(envs.AGENTS), 4, 4, threshold=10.0, return_threshold=30.0)
+    d = detection.Detector("behaviour", list(envs.AGENTS), detection.MoveDetector(4, 4, 4, 10.0), 30.0)
     d.moves.stat, d.moves.failures, d.returns.n = [0.0, 1.0, 2.0, 3.0], [0, 1, 2, 3], 7
-    e = detection.Detector("behaviour", list(envs.AGENTS), 4, 4, threshold=10.0, return_threshold=30.0)
+    e = detection.Detector("behaviour", list(envs.AGENTS), detection.MoveDetector(4, 4, 4, 10.0), 30.0)
     e.load_state_dict(json.loads(json.dumps(d.state_dict())))
     assert e.state_dict() == d.state_dict()
 
@@ -143,16 +145,16 @@ def test_dynamics_detector_pins_the_leg_whose_torque_stopped_mattering():
     """Synthetic legs: each observation changes by B_i a_i plus noise; agent 1's torque then stops acting."""
     rng = np.random.default_rng(0)
     gains = rng.normal(size=(3, 2, 4))
-    detector = detection.DynamicsDetector(3, threshold=20.0)
+    detector = ant_detection.DynamicsDetector(3, threshold=20.0)
     detector.fit(*synthetic_legs(rng, gains, 2000))
     feed(detector, synthetic_legs(rng, gains, 600))
     assert detector.crossed_at is None and max(detector.stat) < 20  # healthy: no alarm in 500 active steps
     feed(detector, synthetic_legs(rng, gains, 50, failed=1))
     assert detector.crossed_at is None and detector.candidate[1] == 1 and detector.candidate[0] <= 610
-    restored = detection.DynamicsDetector(3, threshold=20.0)  # a checkpoint while the candidate waits
+    restored = ant_detection.DynamicsDetector(3, threshold=20.0)  # a checkpoint while the candidate waits
     restored.load_state_dict(json.loads(json.dumps(detector.state_dict())))
     assert restored.state_dict() == detector.state_dict()
-    feed(detector, synthetic_legs(rng, gains, detection.CONFIRM_STEPS, failed=1))  # the refit: its gain is gone
+    feed(detector, synthetic_legs(rng, gains, ant_detection.CONFIRM_STEPS, failed=1))  # the refit: its gain is gone
     assert detector.crossed_by == 1 and detector.crossed_at == restored.candidate[0]
     assert abs(detector.confirmation) < 0.05 and detector.rejected == 0
 
@@ -163,14 +165,16 @@ def test_a_spread_crossing_that_a_refit_explains_is_rejected():
     but a refit on the next CONFIRM_STEPS steps explains it and the candidate is rejected."""
     rng = np.random.default_rng(3)
     gains = rng.normal(size=(4, 2, 5))
-    detector = detection.DynamicsDetector(4, threshold=20.0)
+    detector = ant_detection.DynamicsDetector(4, threshold=20.0)
     detector.fit(*synthetic_legs(rng, gains, 3000))
     stronger = gains.copy()
     stronger[0] *= 1.5
     feed(detector, synthetic_legs(rng, stronger, 100))
     assert detector.candidate is not None and detector.candidate[1:] == (0, "spread")
-    feed(detector, synthetic_legs(rng, stronger, detection.CONFIRM_STEPS))
-    assert detector.crossed_at is None and detector.rejected == 1 and detector.confirmation < detection.CONFIRM_SPREAD
+    feed(detector, synthetic_legs(rng, stronger, ant_detection.CONFIRM_STEPS))
+    assert (
+        detector.crossed_at is None and detector.rejected == 1 and detector.confirmation < ant_detection.CONFIRM_SPREAD
+    )
 
 
 def test_an_effect_crossing_stands_only_if_the_refitted_torque_gain_fell():
@@ -181,16 +185,16 @@ def test_an_effect_crossing_stands_only_if_the_refitted_torque_gain_fell():
     rng = np.random.default_rng(2)
     gains = rng.normal(size=(4, 2, 5))
     healthy = synthetic_legs(rng, gains, 3000)
-    detector = detection.DynamicsDetector(4, threshold=20.0)
+    detector = ant_detection.DynamicsDetector(4, threshold=20.0)
     detector.fit(*healthy)
     feed(detector, synthetic_legs(rng, gains, 300, failed=2, factor=0.6))
     assert detector.candidate is not None and detector.candidate[1] == 2
-    feed(detector, synthetic_legs(rng, gains, detection.CONFIRM_STEPS, failed=2, factor=0.6))
+    feed(detector, synthetic_legs(rng, gains, ant_detection.CONFIRM_STEPS, failed=2, factor=0.6))
     assert detector.crossed_at is None and detector.rejected >= 1 and 0.5 < detector.confirmation < 0.7
     detector.restart()
-    feed(detector, synthetic_legs(rng, gains, 300 + detection.CONFIRM_STEPS, failed=2, factor=0.1))
+    feed(detector, synthetic_legs(rng, gains, 300 + ant_detection.CONFIRM_STEPS, failed=2, factor=0.1))
     assert detector.crossed_by == 2 and 0.05 < detector.confirmation < 0.15
-    at_once = detection.DynamicsDetector(4, threshold=20.0, confirm_steps=0)
+    at_once = ant_detection.DynamicsDetector(4, threshold=20.0, confirm_steps=0)
     at_once.fit(*healthy)
     feed(at_once, synthetic_legs(rng, gains, 300, failed=2, factor=0.6))
     assert at_once.crossed_by == 2 and at_once.candidate is None
@@ -205,16 +209,16 @@ def test_dynamics_detector_finds_a_noisy_torque_by_its_spread():
     rng = np.random.default_rng(1)
     n, obs_dim, act_dim = 4, 6, 2
     gains = rng.normal(size=(n, act_dim, obs_dim))
-    detector = detection.DynamicsDetector(n, threshold=20.0)
+    detector = ant_detection.DynamicsDetector(n, threshold=20.0)
     detector.fit(*synthetic_legs(rng, gains, 4000))
     feed(detector, synthetic_legs(rng, gains, 1000))
     assert detector.crossed_at is None and max(detector.spread_stat) < 20  # healthy: no alarm in 1000 steps
     feed(detector, synthetic_legs(rng, gains, 30, noisy=2))
     assert detector.candidate[1:] == (2, "spread") and detector.candidate[0] <= 1010 and detector.stat[2] < 20
     crossed = detector.candidate[0]
-    feed(detector, synthetic_legs(rng, gains, detection.CONFIRM_STEPS, noisy=2))  # no refit explains the noise
+    feed(detector, synthetic_legs(rng, gains, ant_detection.CONFIRM_STEPS, noisy=2))  # no refit explains the noise
     assert detector.crossed_by == 2 and detector.crossed_at == crossed and detector.crossed_score == "spread"
-    assert detector.confirmation > detection.CONFIRM_SPREAD
+    assert detector.confirmation > ant_detection.CONFIRM_SPREAD
     obs, actions = np.zeros((n, 1, obs_dim)), np.zeros((n, 1, act_dim))
     torque_error = np.array([0.3, -0.2])
     model_b = detector.model[:, obs_dim : obs_dim + act_dim]  # the fitted gains
@@ -227,7 +231,7 @@ def test_dynamics_detector_finds_a_noisy_torque_by_its_spread():
 
 
 class Memory:
-    """The scripts' replay memory as detection.refit reads it: arrays (n_agents, capacity, dim), circular."""
+    """The scripts' replay memory as ant_detection.refit reads it: arrays (n_agents, capacity, dim), circular."""
 
     def __init__(self, n, capacity, obs_dim, act_dim):
         self.capacity, self.pos, self.size = capacity, 0, 0
@@ -243,7 +247,7 @@ class Memory:
 @pytest.mark.parametrize("noisy", [False, True])
 def test_the_window_test_names_a_noise_too_weak_for_the_spread_cusum(noisy):
     """Agent 1's torque gets a noise of std 0.04: over WINDOW_STEPS steps its spread CUSUM does not reach h
-    (the mean shift per step is below the slack), but the window test at the next refit (detection.refit,
+    (the mean shift per step is below the slack), but the window test at the next refit (ant_detection.refit,
     every REFIT_EVERY episodes) refits the latest WINDOW_STEPS steps and flags its spread shift above
     WINDOW_SPREAD; the model then stands, and the next refit's window, noisy again, makes the alarm (score
     "window", at the first window's step). Healthy legs: no flag, no alarm, refitted each time. A second
@@ -252,40 +256,40 @@ def test_the_window_test_names_a_noise_too_weak_for_the_spread_cusum(noisy):
     rng = np.random.default_rng(4)
     gains = rng.normal(size=(4, 2, 5))
     memory = Memory(4, 20_000, 5, 2)
-    memory.add(synthetic_legs(rng, gains, detection.FIT_WINDOW + detection.FIT_MARGIN))
-    detectors = [detection.DynamicsDetector(4, threshold=20.0, window_steps=w) for w in (None, 0)]
-    detectors.append(detection.DynamicsDetector(4, threshold=20.0, window_repeats=1))
-    team = [detection.Detector("behaviour", ["a", "b", "c", "d"], 0, 0, 20.0, 30.0, moves=d) for d in detectors]
+    memory.add(synthetic_legs(rng, gains, ant_detection.FIT_WINDOW + ant_detection.FIT_MARGIN))
+    detectors = [ant_detection.DynamicsDetector(4, threshold=20.0, window_steps=w) for w in (None, 0)]
+    detectors.append(ant_detection.DynamicsDetector(4, threshold=20.0, window_repeats=1))
+    team = [detection.Detector("behaviour", ["a", "b", "c", "d"], d, 30.0) for d in detectors]
     for d in team:
-        detection.refit(d, memory, 0)  # the first fit: no model yet, so no window to test
+        ant_detection.refit(d, memory, 0)  # the first fit: no model yet, so no window to test
     for refit in (1, 2):
-        steps = synthetic_legs(rng, gains, detection.WINDOW_STEPS, noisy=1 if noisy else None, std=0.04)
+        steps = synthetic_legs(rng, gains, ant_detection.WINDOW_STEPS, noisy=1 if noisy else None, std=0.04)
         memory.add(steps)
         for d in team:
             if d.alarm is not None:
                 continue
             feed(d.moves, steps)
             assert d.moves.crossed_at is None and d.moves.candidate is None and max(d.moves.spread_stat) < 20
-            assert d.episode_end(0.0, refit * detection.REFIT_EVERY - 1, 0) is None
+            assert d.episode_end(refit * ant_detection.REFIT_EVERY - 1, 0.0, 0) is None
             model = d.moves.model.copy()
-            detection.refit(d, memory, refit * detection.REFIT_EVERY)
+            ant_detection.refit(d, memory, refit * ant_detection.REFIT_EVERY)
             held = noisy and d is team[0] and refit == 1  # flagged: the model waits for the next window
             assert np.array_equal(model, d.moves.model) == held
-            alarm = d.episode_end(0.0, refit * detection.REFIT_EVERY + 1, 0)
+            alarm = d.episode_end(refit * ant_detection.REFIT_EVERY + 1, 0.0, 0)
             if noisy and d is not team[1] and refit == (1 if d is team[2] else 2):
                 assert alarm["agent"] == "b" and alarm["score"] == "window"
-                assert alarm["confirmation"] > detection.WINDOW_SPREAD
-                assert alarm["crossed_at_step"] == detection.WINDOW_STEPS  # the first window's step
+                assert alarm["confirmation"] > ant_detection.WINDOW_SPREAD
+                assert alarm["crossed_at_step"] == ant_detection.WINDOW_STEPS  # the first window's step
             else:
                 assert alarm is None
                 assert (d.moves.window_flag is not None) == held
             if held:  # a checkpoint while the flag waits: the resumed detector carries it
-                restored = detection.DynamicsDetector(4, threshold=20.0)
+                restored = ant_detection.DynamicsDetector(4, threshold=20.0)
                 restored.load_state_dict(json.loads(json.dumps(d.moves.state_dict())))
-                assert restored.window_flag == (detection.WINDOW_STEPS, 1, 1)
+                assert restored.window_flag == (ant_detection.WINDOW_STEPS, 1, 1)
     team[0].moves.restart()
     model = team[0].moves.model.copy()
-    detection.refit(team[0], memory, 2 * detection.REFIT_EVERY)  # as a run resumed at this episode calls it
+    ant_detection.refit(team[0], memory, 2 * ant_detection.REFIT_EVERY)  # as a run resumed at this episode calls it
     assert team[0].moves.crossed_at is None and np.array_equal(model, team[0].moves.model)
 
 
@@ -295,15 +299,14 @@ def test_a_one_off_window_is_rejected_by_the_next():
     rng = np.random.default_rng(5)
     gains = rng.normal(size=(4, 2, 5))
     memory = Memory(4, 20_000, 5, 2)
-    memory.add(synthetic_legs(rng, gains, detection.FIT_WINDOW + detection.FIT_MARGIN))
-    team = detection.Detector("behaviour", ["a", "b", "c", "d"], 0, 0, 20.0, 30.0,
-                              moves=detection.DynamicsDetector(4, threshold=20.0))  # fmt: skip
-    detection.refit(team, memory, 0)
+    memory.add(synthetic_legs(rng, gains, ant_detection.FIT_WINDOW + ant_detection.FIT_MARGIN))
+    team = detection.Detector("behaviour", ["a", "b", "c", "d"], ant_detection.DynamicsDetector(4, 20.0), 30.0)
+    ant_detection.refit(team, memory, 0)
     for refit, noisy in ((1, 2), (2, None)):
-        memory.add(synthetic_legs(rng, gains, detection.WINDOW_STEPS, noisy=noisy, std=0.08))
+        memory.add(synthetic_legs(rng, gains, ant_detection.WINDOW_STEPS, noisy=noisy, std=0.08))
         model = team.moves.model.copy()
-        detection.refit(team, memory, refit * detection.REFIT_EVERY)
-        assert team.episode_end(0.0, refit * detection.REFIT_EVERY + 1, 0) is None
+        ant_detection.refit(team, memory, refit * ant_detection.REFIT_EVERY)
+        assert team.episode_end(refit * ant_detection.REFIT_EVERY + 1, 0.0, 0) is None
         assert np.array_equal(model, team.moves.model) == (refit == 1)
     assert team.moves.window_flag is None and team.moves.rejected == 1
 
@@ -355,16 +358,20 @@ def test_the_ant_scripts_run_the_new_leg_malfunctions(tmp_path, mode):
 
 # --- several malfunctions in one run ------------------------------------------------------------------------
 def test_a_schedule_lists_the_failures_in_time_order_and_refuses_bad_ones():
-    agents, plan = envs.AGENTS, envs.malfunction_schedule
-    assert plan("green", 5000, ["blue@12000"], agents, 20000) == [(5000, "green"), (12000, "blue")]
-    assert plan("none", 5000, [], agents, 20000) == [(5000, None)]
-    for later, message in ((["green@9000"], "only once"), (["blue@4000"], "one after another"),
-                           (["blue@20000"], "not below --total-episodes"), (["blue:9"], "expected AGENT@EPISODE"),
-                           (["pink@9000"], "unknown agent 'pink'")):  # fmt: skip
+    def plan(agent, episode, later, total_episodes=20000):
+        options = types.SimpleNamespace(malfunction_agent=agent, malfunction_episode=episode)
+        options.later_malfunctions, options.total_episodes = later, total_episodes
+        return envs.malfunction_schedule(options, envs.AGENTS)
+
+    assert plan("green", 5000, ["blue@12000"]) == [(5000, "green"), (12000, "blue")]
+    assert plan("none", 5000, []) == [(5000, None)]
+    refused = [(["green@9000"], "only once"), (["blue@4000"], "one after another")]
+    refused += [(["blue@20000"], "not below --total-episodes"), (["blue:9"], "expected AGENT@EPISODE")]
+    for later, message in [*refused, (["pink@9000"], "unknown agent 'pink'")]:
         with pytest.raises(ValueError, match=message):
-            plan("green", 5000, later, agents, 20000)
+            plan("green", 5000, later)
     with pytest.raises(ValueError, match="needs a --malfunction-agent"):
-        plan("none", 5000, ["blue@9000"], agents, 20000)
+        plan("none", 5000, ["blue@9000"])
 
 
 def test_two_failed_agents_both_stop():
@@ -406,7 +413,7 @@ def test_a_named_agent_does_not_raise_false_alarms_on_its_neighbours(mode):
 
 def test_the_detector_names_a_second_failure_after_rearming():
     env, rng = envs.make_gridworld(), np.random.default_rng(0)
-    detector = detection.Detector("behaviour", list(envs.AGENTS), env.n_rows, env.n_cols, 10.0, 30.0)
+    detector = detection.Detector("behaviour", list(envs.AGENTS), detection.MoveDetector(4, 4, 4, 10.0), 30.0)
     obs, alarms = env.reset_array(seed=0), []
     for episode in range(1, 400):
         if episode in (50, 200):  # green fails, later blue too
@@ -419,7 +426,7 @@ def test_the_detector_names_a_second_failure_after_rearming():
             if terminated or truncated:
                 break
         obs = env.reset_array()
-        if alarm := detector.episode_end(0.0, episode, 0):
+        if alarm := detector.episode_end(episode, 0.0, 0):
             alarms.append((alarm["episode"], alarm["agent"]))
             detector.rearm()
     assert [a for _, a in alarms] == ["green", "blue"]
@@ -462,10 +469,10 @@ ANT_TINY += ["--buffer-size", "2000", "--checkpoint-every", "15", "--hidden-size
 @pytest.fixture
 def small_fit(monkeypatch):
     """The detector's fit window shrunk to these short runs (150 steps, 20 left out, a refit every 2 episodes)."""
-    monkeypatch.setattr(detection, "FIT_WINDOW", 150)
-    monkeypatch.setattr(detection, "FIT_MARGIN", 20)
-    monkeypatch.setattr(detection, "REFIT_EVERY", 2)
-    monkeypatch.setattr(detection, "CONFIRM_STEPS", 30)
+    monkeypatch.setattr(ant_detection, "FIT_WINDOW", 150)
+    monkeypatch.setattr(ant_detection, "FIT_MARGIN", 20)
+    monkeypatch.setattr(ant_detection, "REFIT_EVERY", 2)
+    monkeypatch.setattr(ant_detection, "CONFIRM_STEPS", 30)
 
 
 @pytest.mark.parametrize("script", ["iqf_mqf_ca.py", "maddpg.py"])
@@ -482,8 +489,8 @@ def test_an_ant_script_with_detection_names_the_failed_leg(monkeypatch, tmp_path
     if script == "maddpg.py":
         real = detection.Detector.episode_end
 
-        def forced(self, team_return, episode, global_step):
-            real(self, team_return, episode, global_step)
+        def forced(self, episode, team_return, global_step):
+            real(self, episode, team_return, global_step)
             if episode == 11:
                 self.alarm = {"episode": episode, "global_step": global_step, "agent": "agent_1", "forced": True}
                 return self.alarm
@@ -523,7 +530,7 @@ def test_a_run_resumed_while_a_candidate_waits_writes_the_same_log(monkeypatch, 
 
     import torch
 
-    monkeypatch.setattr(detection, "CONFIRM_STEPS", 45)
+    monkeypatch.setattr(ant_detection, "CONFIRM_STEPS", 45)
     script = os.path.join(REPO, "iqf_mqf_ca.py")
     monkeypatch.chdir(tmp_path)
     argv = [script, *ANT_TINY, "--n-action-samples", "64", "--checkpoint-every", "11", "--detection", "behaviour"]
@@ -592,11 +599,11 @@ def test_the_detection_probe_reads_real_checkpoints_and_refuses_others(monkeypat
     assert tiled["window_tests"] >= 1 and len(tiled["window_max_shift"]) == 4
     assert tiled["tiled_windows"]["windows"] >= tiled["window_tests"] and tiled["tiled_windows"]["steps"] == 40
     assert (
-        tiled["window_repeats"] == detection.WINDOW_REPEATS
+        tiled["window_repeats"] == ant_detection.WINDOW_REPEATS
         and 0 <= tiled["windows_over_threshold"] <= tiled["window_tests"]
     )
     json.dumps([policy, replay, healthy, tiled])  # what --out writes: plain types only
-    monkeypatch.setattr(detection, "WINDOW_SPREAD", -1e9)  # every window over it: the second window names its leg
+    monkeypatch.setattr(ant_detection, "WINDOW_SPREAD", -1e9)  # every window over it: the second window names its leg
     flagged = detection_probe.probe_policy(point, 1, 1, "agent_1", 20, window_steps=40)["window"]
     assert all(w["named"] is not None and "spread_shift_2" in w for w in flagged.values())
     assert "spread_shift_2" not in detection_probe.probe_policy(point, 1, 1, "agent_1", 20, window_steps=40,
@@ -633,11 +640,11 @@ def test_a_second_leg_fails_later_in_an_ant_run(tmp_path, script):
 def test_rearming_restarts_every_statistic():
     """Seen in a run: a reversed green pushed orange's statistic up too before green was named; without the
     restart orange was named one episode later, a false alarm (det__vdn_ca-reversed__6)."""
-    d = detection.Detector("behaviour", list(envs.AGENTS), 4, 4, threshold=10.0, return_threshold=30.0)
+    d = detection.Detector("behaviour", list(envs.AGENTS), detection.MoveDetector(4, 4, 4, 10.0), 30.0)
     d.moves.stat, d.moves.crossed_at, d.moves.crossed_by = [0.0, 0.0, 44.4, 54.7], 100, 3
-    assert d.episode_end(0.0, 5001, 100)["agent"] == "green"
+    assert d.episode_end(5001, 0.0, 100)["agent"] == "green"
     d.rearm()
-    assert d.moves.stat == [0.0] * 4 and d.moves.ignored == [3] and d.episode_end(0.0, 5002, 125) is None
+    assert d.moves.stat == [0.0] * 4 and d.moves.ignored == [3] and d.episode_end(5002, 0.0, 125) is None
 
 
 def test_return_calibration_replays_the_detector_for_every_threshold(tmp_path):

@@ -11,6 +11,7 @@ import sys
 import pytest
 import torch
 
+import ant_env
 import maddpg
 
 SCRIPT = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "maddpg.py")
@@ -271,6 +272,6 @@ def test_corrupt_checkpoint_and_existing_run_are_refused_untouched(run_main, run
 def test_all_observations_contain_the_global_state():
     """Why the default critic input is the concatenated observations: on Ant 4x2 (agent_obsk 1) the
     agents' observations together cover every entry of the 105-d global state."""
-    env = maddpg.make_env(maddpg.Args())
+    env = ant_env.make_env(maddpg.Args())
     covered = set().union(*(set(map(int, ix)) for ix in env.mamujoco.observation_factorization.values()))
     assert covered == set(range(len(env.state()))) and len(env.state()) == 105

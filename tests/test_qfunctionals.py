@@ -13,7 +13,7 @@ import pytest
 import torch
 
 import iqf_mqf_ca
-from buffers import JointReplayMemory
+from ant_buffers import JointReplayMemory
 from iqf_mqf_ca import (
     Basis,
     StackedQFunctionals,

@@ -1,4 +1,4 @@
-"""How well detection.py's Ant detector finds a failed leg of a trained team, offline (no learning).
+"""How well ant_detection.py's detector finds a failed leg of a trained team, offline (no learning).
 
     python tools/detection_probe.py policy runs/mqf_1/malfunction.pt --out results/detection_ant/policy_1.json
     python tools/detection_probe.py replay runs/ca-mqf_2/checkpoint.pt --failure-step 613884
@@ -8,13 +8,13 @@ its training exploration noise; the detector is fitted as the scripts fit it, on
 FIT_WINDOW transitions ending FIT_MARGIN steps before its end); then --healthy-episodes healthy episodes count
 false alarms, and for each leg mode --failure-episodes episodes with --agent's leg failed give the steps to
 the first alarm and the agent it names (the statistics restart for each mode). A crossing (of either score)
-becomes an alarm only once the --confirm-steps steps after it confirm it (detection.py), so an alarm's step and the step
+becomes an alarm only once the --confirm-steps steps after it confirm it (ant_detection.py), so an alarm's step and the step
 its score crossed are both given; --confirm-steps 0 probes the detector as it was before confirmation.
 replay: the scripts' refit protocol (a refit every REFIT_EVERY episodes, taken as REFIT_EVERY x
 max_episode_steps steps) replayed over a checkpoint's replay memory that spans the failure at --failure-step
 (the global step of the run's "before" test row): false alarms before it, the first alarm after it; without
 --failure-step (a malfunction.pt: its replay is all healthy) the false alarms only, and the global steps at
-which they fire. Both also run the window test (detection.refit's, before each refit): policy on the first
+which they fire. Both also run the window test (ant_detection.refit's, before each refit): policy on the first
 --window-steps steps of healthy play and of a noisy leg (std 0.5 and 0.4), then (with --window-repeats > 1,
 after every mode's first window) on the next windows of each against the same model, as a flagged leg's next
 refit meets it; replay before each refit as the scripts do, the model standing while a leg is flagged
@@ -35,7 +35,8 @@ import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-import detection  # noqa: E402
+import ant_detection  # noqa: E402
+import ant_env  # noqa: E402
 import iqf_mqf_ca as qf_script  # noqa: E402
 
 # (key, mode, strength): the leg modes probed, noisy at the scripts' default std and (last, so that the others
@@ -68,7 +69,7 @@ def chronological(memory: dict) -> dict[str, np.ndarray]:
     return {k: memory[k].numpy()[:, order] for k in ("obs", "actions", "next_obs")}
 
 
-def cusum_alarms(detector: detection.DynamicsDetector, obs, actions, next_obs, rejections: list | None = None):
+def cusum_alarms(detector: ant_detection.DynamicsDetector, obs, actions, next_obs, rejections: list | None = None):
     """Feed transitions (n_agents, T, .) one by one; every alarm (a spread crossing, or an effect crossing once
     confirmed) is (the step it fires at, agent, the score that crossed: effect or spread, the step the score
     crossed), and then both statistics restart. Each rejected candidate appends (step, agent, score, the refit's
@@ -85,9 +86,9 @@ def cusum_alarms(detector: detection.DynamicsDetector, obs, actions, next_obs, r
     return alarms
 
 
-def refit_evidence(detector: detection.DynamicsDetector, agents: list[str], steps) -> dict:
+def refit_evidence(detector: ant_detection.DynamicsDetector, agents: list[str], steps) -> dict:
     """What a confirmation would see in the first CONFIRM_STEPS (at least 300) of these steps: every leg's gain
-    ratio and spread shift (detection.DynamicsDetector.refit_evidence)."""
+    ratio and spread shift (ant_detection.DynamicsDetector.refit_evidence)."""
     window = min(steps[0].shape[1], max(detector.confirm_steps, 300))
     gain, shift = detector.refit_evidence(*(part[:, :window] for part in steps))
     return {"steps": window, "gain_ratio": dict(zip(agents, np.round(gain, 3).tolist(), strict=True)),
@@ -99,16 +100,16 @@ def probe_policy(saved: dict, healthy_episodes: int, failure_episodes: int, agen
                  window_repeats: int | None = None) -> dict:  # fmt: skip
     fields = {f.name for f in dataclasses.fields(qf_script.Args)}
     args = qf_script.Args(**{k: v for k, v in saved["args"].items() if k in fields})
-    env = qf_script.make_env(args)
+    env = ant_env.make_env(args)
     basis = qf_script.Basis(args.basis, env.act_dim, args.rank)
     qf = qf_script.StackedQFunctionals(env.n_agents, env.obs_dim, basis.n_features, args.hidden_size)
     qf.load_state_dict(saved["nets"]["qf"])
     rng, generator = np.random.default_rng(args.seed), torch.Generator().manual_seed(args.seed)
-    detector = detection.DynamicsDetector(env.n_agents, threshold, confirm_steps=confirm_steps,
+    detector = ant_detection.DynamicsDetector(env.n_agents, threshold, confirm_steps=confirm_steps,
                                           window_steps=window_steps, window_repeats=window_repeats)  # fmt: skip
     replay = chronological(saved["memory"])
-    end = replay["obs"].shape[1] - detection.FIT_MARGIN
-    detector.fit(*(replay[k][:, end - detection.FIT_WINDOW : end] for k in ("obs", "actions", "next_obs")))
+    end = replay["obs"].shape[1] - ant_detection.FIT_MARGIN
+    detector.fit(*(replay[k][:, end - ant_detection.FIT_WINDOW : end] for k in ("obs", "actions", "next_obs")))
 
     @torch.no_grad()
     def act(obs):
@@ -192,17 +193,17 @@ def probe_replay(saved: dict, failure_step: int | None, threshold: float, confir
     first_step = saved["loop"]["global_step"] - total  # the global step of the oldest transition
     failure = total if failure_step is None else failure_step - first_step  # none: every step is healthy
     needed, every = (
-        detection.FIT_WINDOW + detection.FIT_MARGIN,
-        detection.REFIT_EVERY * saved["args"]["max_episode_steps"],
+        ant_detection.FIT_WINDOW + ant_detection.FIT_MARGIN,
+        ant_detection.REFIT_EVERY * saved["args"]["max_episode_steps"],
     )
     if not needed <= failure < total + (failure_step is None):
         raise ValueError(f"--failure-step {failure_step} is not inside the replay (steps {first_step + needed} to "
                          f"{first_step + total - 1} can be probed)")  # fmt: skip
-    detector = detection.DynamicsDetector(replay["obs"].shape[0], threshold, confirm_steps=confirm_steps,
+    detector = ant_detection.DynamicsDetector(replay["obs"].shape[0], threshold, confirm_steps=confirm_steps,
                                           window_steps=window_steps, window_repeats=window_repeats)  # fmt: skip
     alarms, rejections, evidence, windows, tiled, over = [], [], [], [], [], 0
     for start in range(needed, total, every):
-        if detector.window_steps:  # detection.refit: the latest window_steps steps, before the model is refitted
+        if detector.window_steps:  # ant_detection.refit: the latest window_steps steps, before the model is refitted
             latest = slice(start - detector.window_steps, start)
             flag, rejected = detector.window_flag, detector.rejected
             shift = detector.window_test(*(replay[k][:, latest] for k in ("obs", "actions", "next_obs")))
@@ -214,8 +215,8 @@ def probe_replay(saved: dict, failure_step: int | None, threshold: float, confir
             if detector.crossed_at is not None:
                 alarms.append((start - 1 - failure, detector.crossed_by, "window"))
                 detector.restart()
-        if detector.window_flag is None:  # detection.refit: a flagged leg's next window meets the same model
-            fit = slice(start - needed, start - detection.FIT_MARGIN)
+        if detector.window_flag is None:  # ant_detection.refit: a flagged leg's next window meets the same model
+            fit = slice(start - needed, start - ant_detection.FIT_MARGIN)
             detector.fit(*(replay[k][:, fit] for k in ("obs", "actions", "next_obs")))
         chunk = slice(start, min(start + every, total))
         step = detector.window_steps if tile else 0  # 0: no tiling
@@ -227,7 +228,9 @@ def probe_replay(saved: dict, failure_step: int | None, threshold: float, confir
                                     rejections=chunk_rejections)  # fmt: skip
         rejections += [(first_step + start + t, *rest) for t, *rest in chunk_rejections]
         for t, agent, by, crossed in chunk_alarms:  # what a refit on the steps after each crossing sees
-            after = slice(start + crossed + 1, start + crossed + 1 + max(confirm_steps or 0, detection.CONFIRM_STEPS))
+            after = slice(
+                start + crossed + 1, start + crossed + 1 + max(confirm_steps or 0, ant_detection.CONFIRM_STEPS)
+            )
             if after.stop <= total:
                 gain, shift = detector.refit_evidence(*(replay[k][:, after] for k in ("obs", "actions", "next_obs")))
                 evidence.append(
@@ -266,11 +269,11 @@ def main() -> None:
     parser.add_argument("--agent", default="agent_1", help="policy: the leg that fails")
     parser.add_argument("--failure-step", type=int, help="replay: the global step at which the leg failed (none: "
                         "the whole replay is healthy, as in a malfunction.pt, and only false alarms are counted)")  # fmt: skip
-    parser.add_argument("--confirm-steps", type=int, default=detection.CONFIRM_STEPS,
+    parser.add_argument("--confirm-steps", type=int, default=ant_detection.CONFIRM_STEPS,
                         help="steps after an effect crossing that confirm it (0: every crossing is an alarm)")  # fmt: skip
-    parser.add_argument("--window-steps", type=int, default=detection.WINDOW_STEPS,
+    parser.add_argument("--window-steps", type=int, default=ant_detection.WINDOW_STEPS,
                         help="the window test's length (0: no window test, the detector as before it)")  # fmt: skip
-    parser.add_argument("--window-repeats", type=int, default=detection.WINDOW_REPEATS,
+    parser.add_argument("--window-repeats", type=int, default=ant_detection.WINDOW_REPEATS,
                         help="successive windows of one leg over the threshold that make the alarm (1: one window)")  # fmt: skip
     parser.add_argument("--tile-windows", action="store_true", help="replay: also test every --window-steps "
                         "window of the replay against the model of its refit period (the test's false-alarm odds)")  # fmt: skip

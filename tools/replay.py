@@ -127,9 +127,7 @@ def play(cli: argparse.Namespace, module, saved: dict) -> None:
             return []
         if "failed" in loop:
             return list(loop["failed"])
-        schedule = envs.malfunction_schedule(
-            args.malfunction_agent, args.malfunction_episode, args.later_malfunctions, agents, args.total_episodes
-        )
+        schedule = envs.malfunction_schedule(args, agents)
         return [agent for at, agent in schedule if agent and at <= episode]
 
     if module.__name__ in ("idqn", "vdn_ca"):

@@ -43,6 +43,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from report_stats import mean_ci, wilson  # noqa: E402
 
+import ant_env  # noqa: E402
 import envs  # noqa: E402
 import experiment  # noqa: E402
 import iqf_mqf_ca  # noqa: E402
@@ -80,7 +81,7 @@ def load_team(path: str):
         raise ValueError(f"{path} is from {script}, not iqf_mqf_ca.py or maddpg.py")
     fields = {f.name for f in dataclasses.fields(module.Args)}
     args = module.Args(**{k: v for k, v in ckpt["args"].items() if k in fields})
-    env = module.make_env(args)
+    env = ant_env.make_env(args)
     if module is iqf_mqf_ca:
         basis = iqf_mqf_ca.Basis(args.basis, env.act_dim, args.rank)
         qf = iqf_mqf_ca.StackedQFunctionals(env.n_agents, env.obs_dim, basis.n_features, args.hidden_size)
@@ -295,8 +296,8 @@ def main(args: Args) -> None:
     if args.episodes < 2 or args.workers < 1:
         raise ValueError("--episodes must be >= 2 and --workers >= 1")
     for mode in args.pair_modes:
-        if mode not in envs.MALFUNCTION_MODES:
-            raise ValueError(f"--pair-modes: unknown mode {mode!r} (modes: {', '.join(envs.MALFUNCTION_MODES)})")
+        if mode not in ant_env.MALFUNCTION_MODES:
+            raise ValueError(f"--pair-modes: unknown mode {mode!r} (modes: {', '.join(ant_env.MALFUNCTION_MODES)})")
     for path in args.checkpoints:  # every file is checked before anything is written
         if not os.path.isfile(path):
             raise ValueError(f"no file at {path}")
