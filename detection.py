@@ -15,8 +15,8 @@ Two signals:
   push into it), or an agent already named as failed is within two cells of it (its chosen action says
   nothing about where it really goes); such a step is *explained* and not counted. An unexplained failure
   (the agent stays, or ends elsewhere) is evidence of a malfunction, of any of the grid-world's modes: an
-  immobile agent stays, a reversed one goes the other way, a random one mostly does something else. Per agent, a Bernoulli CUSUM
-  (Page, 1954) accumulates the log-likelihood ratio of "fails with probability p1" against "with p0":
+  immobile agent stays, a reversed one goes the other way, a random one mostly does something else. Per agent,
+  a Bernoulli CUSUM (Page, 1954) accumulates the log-likelihood ratio of "fails with probability p1" against "with p0":
       S_i <- max(0, S_i + log(p1 / p0))            after an unexplained failure,
       S_i <- max(0, S_i + log((1 - p1) / (1 - p0))) after a move that did what it should,
   and the alarm names the agent whose S_i first exceeds the threshold h.

@@ -210,9 +210,8 @@ def graph_pair(
     elif spec in ("green_priority", "help_malfunctioning"):
         targets = ["green"] if spec == "green_priority" else failed
         if not targets or targets[0] not in agents:
-            raise ValueError(
-                f"preset {spec!r} needs {'an agent named green' if spec == 'green_priority' else 'a malfunctioning agent'}"
-            )
+            needs = "an agent named green" if spec == "green_priority" else "a malfunctioning agent"
+            raise ValueError(f"preset {spec!r} needs {needs}")
         after = eye.copy()
         for target in targets:
             after[:, agents.index(target)] = 1.0

@@ -69,7 +69,7 @@ def qf_update_flop(
     next_obs, and the max over the sampled actions' values."""
     sizes = [obs_dim, hidden, hidden, hidden, n_features]
     forward = 2 * n_agents * batch * sum(a * b for a, b in zip(sizes[:-1], sizes[1:], strict=True))
-    return 4 * forward + 2 * n_agents * batch * n_samples * n_features  # fmt: skip
+    return 4 * forward + 2 * n_agents * batch * n_samples * n_features
 
 
 def matmul_rate(threads: int, bf16: bool, repeats: int = 200) -> float:
@@ -110,8 +110,12 @@ def random_baseline(episodes: int) -> dict:
         returns.append(ep_return)
         distances.append(info["distance_from_origin"])
         flips.append(info["upside_down"])
-    return {"team_return": float(np.mean(returns)), "team_return_std": float(np.std(returns)),
-            "origin_distance": float(np.mean(distances)), "upside_down_share": float(np.mean(flips))}  # fmt: skip
+    return {
+        "team_return": float(np.mean(returns)),
+        "team_return_std": float(np.std(returns)),
+        "origin_distance": float(np.mean(distances)),
+        "upside_down_share": float(np.mean(flips)),
+    }
 
 
 if __name__ == "__main__":
@@ -138,10 +142,15 @@ if __name__ == "__main__":
         for precision in args.precision:
             rate = matmul_rate(threads, precision == "bf16")
             ceiling[threads, precision] = 10 * rate / qf_update_flop()  # 10 env steps per update
-            print(f"matmul {precision} {threads} thread(s): {rate / 1e9:.0f} GFLOP/s -> QF ceiling "
-                  f"{ceiling[threads, precision]:.0f} env steps/s", flush=True)  # fmt: skip
-    print(f"{'script':8s} {'threads':>7s} {'prec':>5s} {'SPS':>6s} {'of ceiling':>10s} {'env ms':>7s} "
-          f"{'act+learn ms':>12s}")  # fmt: skip
+            print(
+                f"matmul {precision} {threads} thread(s): {rate / 1e9:.0f} GFLOP/s -> QF ceiling "
+                f"{ceiling[threads, precision]:.0f} env steps/s",
+                flush=True,
+            )
+    print(
+        f"{'script':8s} {'threads':>7s} {'prec':>5s} {'SPS':>6s} {'of ceiling':>10s} {'env ms':>7s} "
+        f"{'act+learn ms':>12s}"
+    )
     fp32_ceiling = ceiling.get((1, "fp32"), ceiling[next(iter(ceiling))])
     for name in args.which:
         for threads in args.threads:

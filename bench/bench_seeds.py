@@ -84,7 +84,8 @@ def main() -> None:
         line = f"{a.n_seeds} seeds in {where} / one seed: {min(r):.2f}-{max(r):.2f}"
         if a.n_seeds == 10:  # three methods (IDQN, VDN, CA-VDN), their processes sharing the cores
             table = 3 * min(seconds[size]) / a.episodes * 20000 / min(a.workers, 3 * -(-a.n_seeds // size))
-            line += f" | Table I at this rate (3 methods x 10 seeds x 20000 episodes, {a.workers} cores): ~{table / 60:.0f} min"
+            at = f"3 methods x 10 seeds x 20000 episodes, {a.workers} cores"
+            line += f" | Table I at this rate ({at}): ~{table / 60:.0f} min"
         print(line)
 
 

@@ -70,12 +70,10 @@ def main() -> None:
     act_s = (time.perf_counter() - tick) / 200
     flop, rate = qf_update_flop(obs_dim=OBS, n_features=basis.n_features), matmul_rate(1, False)
     print(f"update: {update_s * 1e3:.1f} ms, {flop / 1e9:.2f} GFLOP, {flop / update_s / 1e9:.1f} GFLOP/s")
-    print(
-        f"the hidden layer's batched matmul: {rate / 1e9:.1f} GFLOP/s; the update runs at {flop / update_s / rate:.2f} of it"
-    )
-    print(
-        f"greedy action (every env step): {act_s * 1e3:.2f} ms; the update per env step (1 in 10): {update_s * 100:.1f} ms"
-    )
+    share = flop / update_s / rate
+    print(f"the hidden layer's batched matmul: {rate / 1e9:.1f} GFLOP/s; the update runs at {share:.2f} of it")
+    per_step = update_s * 100
+    print(f"greedy action (every env step): {act_s * 1e3:.2f} ms; the update per env step (1 in 10): {per_step:.1f} ms")
     with torch.profiler.profile() as profile:
         for _ in range(a.updates):
             update()

@@ -89,8 +89,7 @@ loss.make_value_estimator(ValueEstimators.TD0, gamma=0.99)
 target = SoftUpdate(loss, eps=0.995)
 optim = torch.optim.Adam(loss.parameters(), lr=1e-4)  # the grid scripts' learning rate
 memory = ReplayBuffer(storage=LazyTensorStorage(100_000), sampler=RandomSampler(), batch_size=128)
-collector = Collector(env, TensorDictSequential(qnet, explore), frames_per_batch=250,
-                              total_frames=args.frames)  # fmt: skip
+collector = Collector(env, TensorDictSequential(qnet, explore), frames_per_batch=250, total_frames=args.frames)
 
 
 def greedy_team_return() -> list[float]:
@@ -120,5 +119,8 @@ for batch in collector:
     explore.step(batch.numel())
     if frames % 25_000 == 0:
         rewards = greedy_team_return()
-        print(f"frames {frames} | greedy rewards {[round(r, 1) for r in rewards]} sum {sum(rewards):.1f} | "
-              f"{time.time() - start:.0f} s", flush=True)  # fmt: skip
+        print(
+            f"frames {frames} | greedy rewards {[round(r, 1) for r in rewards]} sum {sum(rewards):.1f} | "
+            f"{time.time() - start:.0f} s",
+            flush=True,
+        )

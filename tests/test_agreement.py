@@ -1,4 +1,4 @@
-"""tools/agreement.py: a regenerated Table I against the committed one, cell by cell."""
+"""studies/agreement.py: a regenerated Table I against the committed one, cell by cell."""
 
 import csv
 import json
@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-TOOL = [sys.executable, str(ROOT / "tools" / "agreement.py")]
+TOOL = [sys.executable, str(ROOT / "studies" / "agreement.py")]
 RESCUE = ["method", "n", "rescued", "optimal", "first_rescue_median"]
 
 

@@ -1,4 +1,4 @@
-"""tools/curve_spread.py on hand-made curves: inside / below / above the references' range, the mean rank,
+"""studies/curve_spread.py on hand-made curves: inside / below / above the references' range, the mean rank,
 the exchangeable expectations, and one-line errors."""
 
 import json
@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tools"))
+sys.path.insert(0, str(ROOT / "studies"))
 from curve_spread import spread  # noqa: E402
 
 
@@ -33,8 +33,18 @@ def test_the_cli_reads_unfinished_runs_and_stops_at_until(tmp_path):
     for i, base in enumerate((0.0, 10.0)):
         write_run(tmp_path / f"ref{i}", [base + k for k in range(6)], test=base)
     write_run(tmp_path / "cand", [5.0, 5.0, 5.0, 50.0, 50.0, 50.0], test=5.0)
-    cmd = [sys.executable, str(ROOT / "tools" / "curve_spread.py"), str(tmp_path / "cand"), "--reference",
-           str(tmp_path / "ref0"), str(tmp_path / "ref1"), "--until", "300", "--metrics", "team_return"]  # fmt: skip
+    cmd = [
+        sys.executable,
+        str(ROOT / "studies" / "curve_spread.py"),
+        str(tmp_path / "cand"),
+        "--reference",
+        str(tmp_path / "ref0"),
+        str(tmp_path / "ref1"),
+        "--until",
+        "300",
+        "--metrics",
+        "team_return",
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
     assert "eval team_return, episodes 100-300: inside the references' range 3/3" in proc.stdout

@@ -110,8 +110,13 @@ def test_the_detector_state_survives_a_checkpoint():
 def test_a_script_with_detection_names_green_and_reacts_to_its_alarm(tmp_path):
     tiny = ["--total-episodes", "60", "--malfunction-episode", "30", "--eval-every", "10", "--hidden-size", "32"]
     tiny += ["--exploration-episodes", "20", "--train-iterations", "2", "--checkpoint-every", "20"]
-    proc = subprocess.run([sys.executable, os.path.join(REPO, "vdn_ca.py"), *tiny, "--detection", "behaviour",
-                           "--run-name", "d"], cwd=tmp_path, capture_output=True, text=True, timeout=300)  # fmt: skip
+    proc = subprocess.run(
+        [sys.executable, os.path.join(REPO, "vdn_ca.py"), *tiny, "--detection", "behaviour", "--run-name", "d"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     rows = [json.loads(line) for line in (tmp_path / "runs" / "d" / "eval.jsonl").read_text().splitlines()]
     alarms = [r for r in rows if r["kind"] == "alarm"]
@@ -338,8 +343,9 @@ def test_bad_detection_is_a_one_line_error(run_main, tmp_path, script):
 
 @pytest.mark.parametrize("script", ["idqn.py", "vdn_ca.py", "iqf_mqf_ca.py", "maddpg.py"])
 def test_help_lists_the_detection_and_malfunction_options(script):
-    out = subprocess.run([sys.executable, os.path.join(REPO, script), "--help"], capture_output=True, text=True,
-                         timeout=120).stdout  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, os.path.join(REPO, script), "--help"], capture_output=True, text=True, timeout=120
+    ).stdout
     assert "--malfunction-mode" in out
     assert "--detection {oracle,behaviour,return}" in out and "--detection-threshold" in out
 
@@ -349,8 +355,13 @@ def test_the_ant_scripts_run_the_new_leg_malfunctions(tmp_path, mode):
     tiny = ["--algo", "mqf", "--total-episodes", "4", "--malfunction-episode", "2", "--eval-every", "4"]
     tiny += ["--eval-episodes", "1", "--test-episodes", "1", "--max-episode-steps", "20", "--learning-starts", "30"]
     tiny += ["--batch-size", "16", "--buffer-size", "500", "--n-action-samples", "16", "--checkpoint-every", "0"]
-    proc = subprocess.run([sys.executable, os.path.join(REPO, "iqf_mqf_ca.py"), *tiny, "--malfunction-mode", mode,
-                           "--run-name", "m"], cwd=tmp_path, capture_output=True, text=True, timeout=600)  # fmt: skip
+    proc = subprocess.run(
+        [sys.executable, os.path.join(REPO, "iqf_mqf_ca.py"), *tiny, "--malfunction-mode", mode, "--run-name", "m"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     summary = json.loads((tmp_path / "runs" / "m" / "summary.json").read_text())
     assert summary["after"]["phase"] == "after" and math.isfinite(summary["after"]["team_return"])
@@ -438,8 +449,13 @@ def test_a_second_malfunction_fails_another_agent_and_the_graph_composes(tmp_pat
     tiny = ["--total-episodes", "60", "--malfunction-episode", "20", "--later-malfunctions", "blue@40"]
     tiny += ["--eval-every", "5", "--hidden-size", "32", "--exploration-episodes", "10", "--train-iterations", "2"]
     graph = ["--relational-graph", "help_malfunctioning"] if script == "vdn_ca.py" else []
-    proc = subprocess.run([sys.executable, os.path.join(REPO, script), *tiny, *graph, "--run-name", "two"],
-                          cwd=tmp_path, capture_output=True, text=True, timeout=300)  # fmt: skip
+    proc = subprocess.run(
+        [sys.executable, os.path.join(REPO, script), *tiny, *graph, "--run-name", "two"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "episode 20: green malfunctions" in proc.stdout and "episode 40: blue malfunctions" in proc.stdout
     rows = [json.loads(line) for line in (tmp_path / "runs" / "two" / "eval.jsonl").read_text().splitlines()]
@@ -454,8 +470,18 @@ def test_a_second_malfunction_fails_another_agent_and_the_graph_composes(tmp_pat
 
 @pytest.mark.parametrize("later", [["green@30"], ["blue@30", "blue@40"], ["blue@99"], ["blue@10"]])
 def test_bad_malfunction_schedules_are_one_line_errors(run_main, tmp_path, later):
-    code, err = run_main("vdn_ca.py", tmp_path, "--total-episodes", "60", "--malfunction-episode", "20",
-                         "--later-malfunctions", *later, "--run-name", "x")  # fmt: skip
+    code, err = run_main(
+        "vdn_ca.py",
+        tmp_path,
+        "--total-episodes",
+        "60",
+        "--malfunction-episode",
+        "20",
+        "--later-malfunctions",
+        *later,
+        "--run-name",
+        "x",
+    )
     assert code == 2 and err.startswith("error:") and err.count("\n") == 1
     assert not (tmp_path / "runs").exists()
 
@@ -554,8 +580,10 @@ def test_a_branch_from_a_trained_team_detects_the_failure(monkeypatch, tmp_path,
 
     script = os.path.join(REPO, "iqf_mqf_ca.py")
     monkeypatch.chdir(tmp_path)
-    for argv in (["--run-name", "src", "--malfunction-checkpoint"],
-                 ["--run-name", "b", "--branch-from", "runs/src/malfunction.pt", "--detection", "behaviour"]):  # fmt: skip
+    for argv in (
+        ["--run-name", "src", "--malfunction-checkpoint"],
+        ["--run-name", "b", "--branch-from", "runs/src/malfunction.pt", "--detection", "behaviour"],
+    ):
         monkeypatch.setattr(sys, "argv", [script, *ANT_TINY, "--n-action-samples", "64", *argv])
         runpy.run_path(script, run_name="__main__")
     rows = [json.loads(line) for line in (tmp_path / "runs" / "b" / "eval.jsonl").read_text().splitlines()]
@@ -566,12 +594,12 @@ def test_a_branch_from_a_trained_team_detects_the_failure(monkeypatch, tmp_path,
 
 
 def test_the_detection_probe_reads_real_checkpoints_and_refuses_others(monkeypatch, tmp_path, small_fit):
-    """tools/detection_probe.py on a tiny run's malfunction.pt (policy) and checkpoint.pt (replay)."""
+    """studies/detection_probe.py on a tiny run's malfunction.pt (policy) and checkpoint.pt (replay)."""
     import runpy
 
     import torch
 
-    sys.path.insert(0, os.path.join(REPO, "tools"))
+    sys.path.insert(0, os.path.join(REPO, "studies"))
     import detection_probe
 
     script = os.path.join(REPO, "iqf_mqf_ca.py")
@@ -594,8 +622,9 @@ def test_the_detection_probe_reads_real_checkpoints_and_refuses_others(monkeypat
         len(healthy["rejected"]) == healthy["rejected_crossings"]
         and len(healthy["alarm_refits"]) <= healthy["false_alarms"]
     )
-    tiled = detection_probe.probe_replay(detection_probe.load("runs/r/malfunction.pt"), None, 20, window_steps=40,
-                                         tile=True)  # fmt: skip
+    tiled = detection_probe.probe_replay(
+        detection_probe.load("runs/r/malfunction.pt"), None, 20, window_steps=40, tile=True
+    )
     assert tiled["window_tests"] >= 1 and len(tiled["window_max_shift"]) == 4
     assert tiled["tiled_windows"]["windows"] >= tiled["window_tests"] and tiled["tiled_windows"]["steps"] == 40
     assert (
@@ -606,12 +635,21 @@ def test_the_detection_probe_reads_real_checkpoints_and_refuses_others(monkeypat
     monkeypatch.setattr(ant_detection, "WINDOW_SPREAD", -1e9)  # every window over it: the second window names its leg
     flagged = detection_probe.probe_policy(point, 1, 1, "agent_1", 20, window_steps=40)["window"]
     assert all(w["named"] is not None and "spread_shift_2" in w for w in flagged.values())
-    assert "spread_shift_2" not in detection_probe.probe_policy(point, 1, 1, "agent_1", 20, window_steps=40,
-                                                                window_repeats=1)["window"]["healthy"]  # fmt: skip
+    assert (
+        "spread_shift_2"
+        not in detection_probe.probe_policy(point, 1, 1, "agent_1", 20, window_steps=40, window_repeats=1)["window"][
+            "healthy"
+        ]
+    )
     torch.save({"script": "maddpg.py", "format": 3, "memory": {}}, tmp_path / "other.pt")
     for path, message in (("other.pt", "is from maddpg.py format 3"), ("none.pt", "no file at none.pt")):
-        proc = subprocess.run([sys.executable, os.path.join(REPO, "tools", "detection_probe.py"), "policy", path],
-                              cwd=tmp_path, capture_output=True, text=True, timeout=120)  # fmt: skip
+        proc = subprocess.run(
+            [sys.executable, os.path.join(REPO, "studies", "detection_probe.py"), "policy", path],
+            cwd=tmp_path,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert proc.returncode == 2 and proc.stderr.startswith("error:") and message in proc.stderr
 
 
@@ -623,16 +661,22 @@ def test_a_second_leg_fails_later_in_an_ant_run(tmp_path, script):
     extra = ["--n-action-samples", "64"] if script == "iqf_mqf_ca.py" else []
     argv = [*ANT_TINY, *extra, "--malfunction-mode", "lock", "--later-malfunctions", "agent_3@12", "--run-name", "two"]
     argv[argv.index("--checkpoint-every") + 1] = "14"
-    proc = subprocess.run([sys.executable, os.path.join(REPO, script), *argv], cwd=tmp_path, capture_output=True,
-                          text=True, timeout=600)  # fmt: skip
+    proc = subprocess.run(
+        [sys.executable, os.path.join(REPO, script), *argv], cwd=tmp_path, capture_output=True, text=True, timeout=600
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     rows = [json.loads(line) for line in (tmp_path / "runs" / "two" / "eval.jsonl").read_text().splitlines()]
     assert [r["episode"] for r in rows if r["kind"] == "test"] == [10, 12, 16]
     ckpt = torch.load(tmp_path / "runs" / "two" / "checkpoint.pt", weights_only=True)  # episode 14
     assert ckpt["loop"]["failed"] == ckpt["loop"]["named"] == ["agent_1", "agent_3"]
     assert len(ckpt["loop"]["lock_angles"]) == 4  # the two locked legs' two joints each
-    bad = subprocess.run([sys.executable, os.path.join(REPO, script), *argv[:-1], "bad", "--later-malfunctions",
-                          "agent_1@12"], cwd=tmp_path, capture_output=True, text=True, timeout=300)  # fmt: skip
+    bad = subprocess.run(
+        [sys.executable, os.path.join(REPO, script), *argv[:-1], "bad", "--later-malfunctions", "agent_1@12"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert bad.returncode == 2 and "an agent can malfunction only once" in bad.stderr
     assert not (tmp_path / "runs" / "bad").exists()
 
@@ -648,10 +692,10 @@ def test_rearming_restarts_every_statistic():
 
 
 def test_return_calibration_replays_the_detector_for_every_threshold(tmp_path):
-    """tools/return_calibration.py on hand-made returns: a flat 24 then 10 from episode 301 crosses h = 10
+    """studies/return_calibration.py on hand-made returns: a flat 24 then 10 from episode 301 crosses h = 10
     after 5 episodes (2.5 per capped episode: 12.5 > 10) and h = 20 after 9; ten episodes at 10 in the healthy
     phase (episodes 251-260) are a false alarm at h = 10 (episode 255) and set the peak the rule works from."""
-    sys.path.insert(0, os.path.join(REPO, "tools"))
+    sys.path.insert(0, os.path.join(REPO, "studies"))
     import return_calibration
 
     flat, dip = [24.0] * 300 + [10.0] * 50, [24.0] * 250 + [10.0] * 10 + [24.0] * 40 + [10.0] * 50
@@ -665,7 +709,8 @@ def test_return_calibration_replays_the_detector_for_every_threshold(tmp_path):
     out = tmp_path / "table.md"
     code = return_calibration.main([str(tmp_path / "flat.txt"), "--failure-episode", "300", "--out", str(out)])
     assert code == 0 and "| flat | 300 | 0.0 | 1 | 5 | 7 | 9 | 13 | 21 |" in out.read_text()
-    assert return_calibration.main([str(tmp_path / "flat.txt"), "--failure-episode", "400"]) == 2
+    with pytest.raises(ValueError, match="without episodes after the failure episode 400"):
+        return_calibration.main([str(tmp_path / "flat.txt"), "--failure-episode", "400"])
 
 
 def test_the_drought_statistic_counts_episodes_without_a_top_decile_return(tmp_path):
@@ -673,7 +718,7 @@ def test_the_drought_statistic_counts_episodes_without_a_top_decile_return(tmp_p
     100 episodes, so while healthy S peaks at 90 x log(0.99 / 0.9) before each burst; from episode 500 on
     always 50: no episode reaches the top decile, S grows by log(0.99 / 0.9) an episode and crosses h = 10
     within ceil(10 / 0.0953) = 105 of them."""
-    sys.path.insert(0, os.path.join(REPO, "tools"))
+    sys.path.insert(0, os.path.join(REPO, "studies"))
     import return_calibration
 
     returns = [float(i % 100) for i in range(500)] + [50.0] * 200
@@ -688,13 +733,14 @@ def test_the_drought_statistic_counts_episodes_without_a_top_decile_return(tmp_p
     assert return_calibration.main([*argv, "--window", "100", "--out", str(out)]) == 0
     row = out.read_text().splitlines()[2].split(" | ")
     assert int(row[-1].rstrip(" |")) == return_calibration.first_crossing(stat, 10.0, 500)
-    assert return_calibration.main([*argv, "--window", "5"]) == 2
+    with pytest.raises(ValueError, match="--window must be >= 10"):
+        return_calibration.main([*argv, "--window", "5"])
 
 
 def test_return_calibration_reads_a_run_folder_once_per_episode(tmp_path, capsys):
     """A run folder stands in for a returns file: its charts/episodic_return in step order, the episodes a
     resumed run logs again counted once; a folder without that tag is a one-line error."""
-    sys.path.insert(0, os.path.join(REPO, "tools"))
+    sys.path.insert(0, os.path.join(REPO, "studies"))
     import return_calibration
     from torch.utils.tensorboard import SummaryWriter
 
@@ -708,16 +754,17 @@ def test_return_calibration_reads_a_run_folder_once_per_episode(tmp_path, capsys
     assert return_calibration.main([str(run), "--failure-episode", "300", "--candidates", "10", "20"]) == 0
     assert f"| {run} | 300 | 0.0 | 1 | 5 | 9 |" in capsys.readouterr().out
     (tmp_path / "empty").mkdir()
-    assert return_calibration.main([str(tmp_path / "empty"), "--failure-episode", "300"]) == 2
-    assert capsys.readouterr().err.startswith("error: ")
+    argv = [os.path.join(REPO, "studies", "return_calibration.py"), str(tmp_path / "empty"), "--failure-episode", "300"]
+    proc = subprocess.run([sys.executable, *argv], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2 and proc.stderr.startswith("error: ") and len(proc.stderr.splitlines()) == 1
 
 
 def test_detection_report_reads_delays_and_false_alarms(tmp_path):
-    """tools/detection_report.py on hand-made run folders: a behaviour alarm's delay in steps is to the step
+    """studies/detection_report.py on hand-made run folders: a behaviour alarm's delay in steps is to the step
     its statistic crossed, a return alarm's to the alarm episode's last step; an alarm before the failure is
     false and ends the healthy phase."""
-    sys.path.insert(0, REPO)
-    from tools import detection_report
+    sys.path.insert(0, os.path.join(REPO, "studies"))
+    import detection_report
 
     def folder(name, detection_mode, alarm):
         d = tmp_path / name

@@ -82,8 +82,13 @@ def test_a_run_folder_in_use_is_refused_and_a_dead_holders_lock_taken_over(run_m
         holder.kill()
         holder.wait()
     # the holder is gone (killed, its lock file left behind): the OS freed its lock, so the run goes ahead
-    proc = subprocess.run([sys.executable, str(ROOT / "vdn_ca.py"), "--run-name", "x", *GRID_TINY], cwd=tmp_path,
-                          capture_output=True, text=True, timeout=300)  # fmt: skip
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "vdn_ca.py"), "--run-name", "x", *GRID_TINY],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert (run_dir / "summary.json").exists()
 
@@ -106,12 +111,15 @@ def terminate_after(cmd, cwd, marker: str, sig=signal.SIGTERM):
     "script,options,marker",
     [
         ("vdn_ca.py", [*GRID_TINY, "--total-episodes", "200", "--checkpoint-every", "100"], "episode 20/"),
-        ("iqf_mqf_ca.py", ["--total-episodes", "14", "--malfunction-episode", "5", "--eval-every", "2",
-                           "--eval-episodes", "1", "--test-episodes", "1", "--max-episode-steps", "20",
-                           "--learning-starts", "30", "--batch-size", "16", "--buffer-size", "500",
-                           "--n-action-samples", "32", "--checkpoint-every", "0", "--log-every", "3"], "episode 3/"),
+        (
+            "iqf_mqf_ca.py",
+            "--total-episodes 14 --malfunction-episode 5 --eval-every 2 --eval-episodes 1 --test-episodes 1 "
+            "--max-episode-steps 20 --learning-starts 30 --batch-size 16 --buffer-size 500 --n-action-samples 32 "
+            "--checkpoint-every 0 --log-every 3".split(),
+            "episode 3/",
+        ),
     ],
-)  # fmt: skip
+)
 def test_sigterm_checkpoints_and_the_resumed_run_equals_an_uninterrupted_one(tmp_path, script, options, marker):
     cmd = [sys.executable, str(ROOT / script), *options]
     full = subprocess.run([*cmd, "--run-name", "full"], cwd=tmp_path, capture_output=True, text=True, timeout=600)
@@ -120,8 +128,9 @@ def test_sigterm_checkpoints_and_the_resumed_run_equals_an_uninterrupted_one(tmp
     assert code == 130 and "checkpoint written" in out, out[-2000:]
     cut = tmp_path / "runs" / "cut"
     assert (cut / "checkpoint.pt").exists() and not (cut / "summary.json").exists() and not (cut / "lock").exists()
-    resumed = subprocess.run([*cmd, "--run-name", "cut", "--resume"], cwd=tmp_path, capture_output=True, text=True,
-                             timeout=600)  # fmt: skip
+    resumed = subprocess.run(
+        [*cmd, "--run-name", "cut", "--resume"], cwd=tmp_path, capture_output=True, text=True, timeout=600
+    )
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert (cut / "eval.jsonl").read_text() == (tmp_path / "runs" / "full" / "eval.jsonl").read_text()
 
@@ -129,8 +138,13 @@ def test_sigterm_checkpoints_and_the_resumed_run_equals_an_uninterrupted_one(tmp
 def test_a_finished_run_names_its_folder_records_provenance_and_drops_its_checkpoint(tmp_path):
     import json
 
-    proc = subprocess.run([sys.executable, str(ROOT / "vdn_ca.py"), "--run-name", "done", *GRID_TINY], cwd=tmp_path,
-                          capture_output=True, text=True, timeout=300)  # fmt: skip
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "vdn_ca.py"), "--run-name", "done", *GRID_TINY],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stdout.splitlines()[0] == "run folder: runs/done"
     run_dir = tmp_path / "runs" / "done"
@@ -181,8 +195,9 @@ RESUME_TINY["maddpg.py"] = ANT_TINY
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_a_bare_resume_continues_with_the_saved_options_and_refuses_other_ones(tmp_path, script):
     def run(*argv):
-        return subprocess.run([sys.executable, str(ROOT / script), *argv], cwd=tmp_path, capture_output=True,
-                              text=True, timeout=600)  # fmt: skip
+        return subprocess.run(
+            [sys.executable, str(ROOT / script), *argv], cwd=tmp_path, capture_output=True, text=True, timeout=600
+        )
 
     first = run("--run-name", "x", "--seed", "3", "--keep-checkpoint", *RESUME_TINY[script])
     assert first.returncode == 0, first.stderr[-2000:]
@@ -204,8 +219,9 @@ def test_replay_refuses_what_is_not_a_model_of_the_four_scripts(tmp_path, conten
         torch.save({"script": "other.py", "format": 3}, path)
     else:
         path.write_bytes(content)
-    proc = subprocess.run([sys.executable, str(ROOT / "tools" / "replay.py"), str(path)], capture_output=True,
-                          text=True, timeout=120)  # fmt: skip
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "tools" / "replay.py"), str(path)], capture_output=True, text=True, timeout=120
+    )
     assert proc.returncode == 2 and proc.stderr.startswith("error: ") and message in proc.stderr
     assert proc.stderr.count("\n") == 1
 

@@ -1,4 +1,5 @@
-"""pip install . installs every top-level module of the repository and tools/, nothing else, and they import.
+"""pip install . installs every top-level module of the repository, nothing else (no package named tools, nor any
+of tools/ and studies/, which are scripts run from a checkout), and they import.
 
 The modules are read off the checkout (its top-level *.py files), not off pyproject.toml, so a new module that
 the packaging leaves out fails here: the built wheel is installed into a folder of its own and every module is
@@ -13,7 +14,6 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 MODULES = sorted(p.stem for p in ROOT.glob("*.py"))  # envs, relational, the four scripts, detection, experiment, ...
-TOOLS = sorted(p.stem for p in (ROOT / "tools").glob("*.py") if p.stem != "__init__")
 # Imports each module named on the command line; prints {module: file it came from} or the first failure.
 IMPORT_ALL = """
 import importlib, json, sys
@@ -24,9 +24,8 @@ print(json.dumps(found))
 """
 
 
-def test_the_installed_project_holds_and_imports_every_top_level_module_and_tools(tmp_path):
-    assert {"envs", "relational", "idqn", "vdn_ca", "iqf_mqf_ca", "maddpg", "detection"} <= set(MODULES)
-    assert "runner" in TOOLS
+def test_the_installed_project_holds_and_imports_every_top_level_module_and_no_tools_package(tmp_path):
+    assert {"envs", "relational", "idqn", "vdn_ca", "iqf_mqf_ca", "maddpg", "detection", "ant_env"} <= set(MODULES)
     src = tmp_path / "src"  # a copy, so the build leaves no build/ or *.egg-info in the checkout
     shutil.copytree(
         ROOT,
@@ -47,7 +46,7 @@ def test_the_installed_project_holds_and_imports_every_top_level_module_and_tool
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     # Only the install folder on the path; the interpreter's own site-packages still provide the dependencies.
     env = {"PYTHONPATH": str(target), "PATH": "/usr/bin:/bin", "MPLBACKEND": "Agg", "HOME": str(tmp_path)}
-    names = MODULES + ["tools"] + [f"tools.{t}" for t in TOOLS]
+    names = MODULES
     proc = subprocess.run(
         [sys.executable, "-c", IMPORT_ALL, *names], capture_output=True, text=True, timeout=300, cwd=elsewhere, env=env
     )
@@ -56,7 +55,7 @@ def test_the_installed_project_holds_and_imports_every_top_level_module_and_tool
     assert sorted(found) == sorted(names)
     outside = {name: path for name, path in found.items() if not Path(path).resolve().is_relative_to(target.resolve())}
     assert not outside, f"imported from outside the install: {outside}"
-    # and nothing else: no bench/, tests/, results/
+    # and nothing else: no tools/, studies/, bench/, tests/, results/
     files = {n for n in zipfile.ZipFile(wheel).namelist() if ".dist-info/" not in n}
-    expected = {f"{m}.py" for m in MODULES} | {f"tools/{p.name}" for p in (ROOT / "tools").glob("*.py")}
+    expected = {f"{m}.py" for m in MODULES}  # no tools/ among them: the name is taken by other distributions
     assert files == expected, f"missing: {sorted(expected - files)}, not wanted: {sorted(files - expected)}"

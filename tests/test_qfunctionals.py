@@ -307,9 +307,21 @@ def test_ca_mqf_smoke_run_writes_the_logging_contract(ca_run):
     assert summary["malfunction_episode"] == 3 and summary["n_updates"] > 0
     assert any(f.startswith("events.out.tfevents") for f in os.listdir(run_dir))
     # tools/replay.py plays the saved policy with the locked leg and films it
-    replay = subprocess.run([sys.executable, os.path.join(os.path.dirname(SCRIPT), "tools", "replay.py"),
-                             str(run_dir / "model.pt"), "--out", "a.mp4", "--episodes", "2"], cwd=ca_run,
-                            capture_output=True, text=True, timeout=300)  # fmt: skip
+    replay = subprocess.run(
+        [
+            sys.executable,
+            os.path.join(os.path.dirname(SCRIPT), "tools", "replay.py"),
+            str(run_dir / "model.pt"),
+            "--out",
+            "a.mp4",
+            "--episodes",
+            "2",
+        ],
+        cwd=ca_run,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert replay.returncode == 0, replay.stderr
     assert "CA-MQF, malfunction: True; 2 episodes" in replay.stdout and (ca_run / "a.mp4").stat().st_size > 0
 
@@ -426,7 +438,18 @@ def test_a_branch_may_change_the_target_value_after_the_malfunction(tmp_path):
     assert [r for r in top if r["phase"] == "after"] != [r for r in full if r["phase"] == "after"]
     config = json.loads((tmp_path / "runs" / "top" / "config.json").read_text())
     assert config["target_value"] == "top-mean" and config["top_fraction"] == 0.5 and "max_grad_norm" not in config
-    run(tmp_path, "--algo", "mqf", "--run-name", "noisy", *branch, "--malfunction-mode", "noisy", "--malfunction-strength", "1.0")  # fmt: skip
+    run(
+        tmp_path,
+        "--algo",
+        "mqf",
+        "--run-name",
+        "noisy",
+        *branch,
+        "--malfunction-mode",
+        "noisy",
+        "--malfunction-strength",
+        "1.0",
+    )
     assert [r for r in read_rows(tmp_path / "runs" / "noisy") if r["phase"] == "before"] == before
     config = json.loads((tmp_path / "runs" / "noisy" / "config.json").read_text())
     assert config["malfunction_mode"] == "noisy" and config["malfunction_strength"] == 1.0

@@ -325,7 +325,10 @@ def test_per_seed_paired_comparison_on_known_differences(tmp_path):
     for seed, gap in ((1, 1.0), (2, 0.0)):
         for method, plus in (("MQF", 0.0), ("CA-MQF", gap)):
             rows = [ant_row("eval", e, "before", 50.0, 8.0) for e in range(10, 101, 10)]
-            rows += [ant_row("eval", e, "after", 40.0 + plus * k, 9.0 + 0.1 * plus * k) for k, e in enumerate(range(110, 201, 10), 1)]  # fmt: skip
+            rows += [
+                ant_row("eval", e, "after", 40.0 + plus * k, 9.0 + 0.1 * plus * k)
+                for k, e in enumerate(range(110, 201, 10), 1)
+            ]
             before, after = (
                 ant_row("test", 100, "before", 50.0, 8.0),
                 ant_row("test", 200, "after", 60.0 + 30 * plus, 9.0),
@@ -502,14 +505,27 @@ def test_compare_lists_differing_options_final_levels_and_peak_td_loss(tmp_path)
         ("fast", 1e-3, ["agent_2@300"], [-10.0, 0.0, 5.0, 8.0]),
     ):
         rows = [ant_row("eval", 100 * (i + 1), "before", r, 1.0 + i) for i, r in enumerate(rets)]
-        d = write_run(runs, name, "MQF", 1, rows, ant_row("test", 400, "before", -1.0, 2.0),
-                      ant_row("test", 400, "after", -2.0, 3.0), env_id="Ant-4x2", total=400, malfunction=399)  # fmt: skip
+        d = write_run(
+            runs,
+            name,
+            "MQF",
+            1,
+            rows,
+            ant_row("test", 400, "before", -1.0, 2.0),
+            ant_row("test", 400, "after", -2.0, 3.0),
+            env_id="Ant-4x2",
+            total=400,
+            malfunction=399,
+        )
         config = json.loads((d / "config.json").read_text()) | {"learning_rate": lr, "tau": 0.01}
         config["later_malfunctions"] = later  # a list-valued option that differs: printed as it is
         (d / "config.json").write_text(json.dumps(config))
     with SummaryWriter(runs / "fast") as writer:  # only one run logged a TD loss; the malfunction: step 40000
-        for step, loss, mse, q, norm in [(0, 3.0, 6.0, -5.0, 1.0), (40000, 7e5, 9e5, -80.0, 30.0),
-                                         (40001, 12.0, 20.0, 60.0, 2.0)]:  # fmt: skip
+        for step, loss, mse, q, norm in [
+            (0, 3.0, 6.0, -5.0, 1.0),
+            (40000, 7e5, 9e5, -80.0, 30.0),
+            (40001, 12.0, 20.0, 60.0, 2.0),
+        ]:
             writer.add_scalar("losses/td_loss", loss, step)
             writer.add_scalar("losses/td_loss_mse", mse, step)
             writer.add_scalar("losses/q_taken_mean", q, step)
@@ -519,9 +535,20 @@ def test_compare_lists_differing_options_final_levels_and_peak_td_loss(tmp_path)
     assert proc.returncode == 0, proc.stderr
     rows = {r["run"]: r for r in read_csv(runs / "compare.csv")}
     # learning_rate and later_malfunctions differ, so they are columns; tau, the seed, the method are shared
-    assert set(rows["fast"]) == {"run", "later_malfunctions", "learning_rate", "before_team_return", "before_origin_distance",
-                                 "final2_team_return", "final2_origin_distance", "peak_td_loss",
-                                 "peak_td_mse_before", "peak_td_mse_after", "peak_abs_q_taken", "peak_grad_norm"}  # fmt: skip
+    assert set(rows["fast"]) == {
+        "run",
+        "later_malfunctions",
+        "learning_rate",
+        "before_team_return",
+        "before_origin_distance",
+        "final2_team_return",
+        "final2_origin_distance",
+        "peak_td_loss",
+        "peak_td_mse_before",
+        "peak_td_mse_after",
+        "peak_abs_q_taken",
+        "peak_grad_norm",
+    }
     assert float(rows["fast"]["learning_rate"]) == 1e-3 and float(rows["slow"]["learning_rate"]) == 1e-4
     assert float(rows["slow"]["final2_team_return"]) == -25.0 and float(rows["fast"]["final2_team_return"]) == 6.5
     assert float(rows["slow"]["final2_origin_distance"]) == 3.5

@@ -15,8 +15,9 @@ from same_logs import compare  # noqa: E402
 
 def write_run(d: Path, losses, returns, sps):
     d.mkdir(parents=True)
-    (d / "eval.jsonl").write_text("".join(json.dumps({"episode": 100 * (i + 1), "team_return": r}) + "\n"
-                                          for i, r in enumerate(returns)))  # fmt: skip
+    (d / "eval.jsonl").write_text(
+        "".join(json.dumps({"episode": 100 * (i + 1), "team_return": r}) + "\n" for i, r in enumerate(returns))
+    )
     writer = SummaryWriter(str(d))
     for step, (loss, s) in enumerate(zip(losses, sps, strict=True)):
         writer.add_scalar("losses/td_loss", loss, step)
@@ -29,8 +30,10 @@ def test_equal_over_the_common_stretch_and_wall_clock_ignored(tmp_path):
     write_run(tmp_path / "b", [1.0, 0.5, 0.25, 0.125], [-3.0, 1.5, 2.0], sps=[200, 210, 220, 230])  # runs on
     matched, differed = compare(tmp_path / "a", tmp_path / "b")
     assert differed == []
-    assert matched == ["eval.jsonl: 2 of 2 common rows identical (2 vs 3 rows)",
-                       "scalars: 3 of 3 common (tag, step) equal, up to step 2"]  # fmt: skip
+    assert matched == [
+        "eval.jsonl: 2 of 2 common rows identical (2 vs 3 rows)",
+        "scalars: 3 of 3 common (tag, step) equal, up to step 2",
+    ]
 
 
 def test_a_changed_scalar_or_row_is_found(tmp_path):

@@ -1,4 +1,4 @@
-"""tools/sensitivity.py on synthetic logs with known answers: cells, rescue and collapse counts, the censored
+"""studies/sensitivity.py on synthetic logs with known answers: cells, rescue and collapse counts, the censored
 median of the first rescue, Fisher's p, the paper's-picture flag, and refusal of mixed protocols."""
 
 import json
@@ -36,7 +36,7 @@ def fake_run(runs, name, method, seed, lr, rescue_at=None, final=22.0, **config)
 
 
 def run_tool(runs, out):
-    cmd = [sys.executable, str(ROOT / "tools" / "sensitivity.py"), "--runs-dir", str(runs), "--out-dir", str(out)]
+    cmd = [sys.executable, str(ROOT / "studies" / "sensitivity.py"), "--runs-dir", str(runs), "--out-dir", str(out)]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=120)
 
 
@@ -118,7 +118,7 @@ def test_a_vdn_that_lost_the_optimum_before_the_malfunction_is_not_the_papers_co
 
 
 def test_pairs_tie_when_neither_or_both_rescue_at_the_same_eval():
-    sys.path.insert(0, str(ROOT / "tools"))
+    sys.path.insert(0, str(ROOT / "studies"))
     from sensitivity import paired_outcomes
 
     nan = float("nan")
@@ -126,8 +126,12 @@ def test_pairs_tie_when_neither_or_both_rescue_at_the_same_eval():
     def out(seed, rescued, first):
         return {"seed": seed, "rescued": rescued, "first_rescue": first, "before": 24.0, "collapsed": not rescued}
 
-    cells = {(1e-3, "squared", 1.0): {"CA-VDN": [out(1, False, nan), out(2, True, 50.0), out(3, False, 90.0)],
-                                      "VDN": [out(1, False, nan), out(2, True, 50.0), out(3, True, 40.0), out(4, True, 1.0)]}}  # fmt: skip
+    cells = {
+        (1e-3, "squared", 1.0): {
+            "CA-VDN": [out(1, False, nan), out(2, True, 50.0), out(3, False, 90.0)],
+            "VDN": [out(1, False, nan), out(2, True, 50.0), out(3, True, 40.0), out(4, True, 1.0)],
+        }
+    }
     o = paired_outcomes(cells)  # seed 4 has no CA-VDN run: unpaired, left out
     assert (o["pairs"], o["both"], o["ca_only"], o["vdn_only"], o["neither"]) == (3, 1, 0, 1, 1)
     assert (o["ca_first"], o["vdn_first"], o["ties"]) == (0, 1, 2) and o["sign_p"] == 1.0 and o["mcnemar_p"] == 1.0

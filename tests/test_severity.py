@@ -1,4 +1,4 @@
-"""tools/severity.py: failures of a trained team tested without retraining, paired with the healthy episodes."""
+"""studies/severity.py: failures of a trained team tested without retraining, paired with the healthy episodes."""
 
 import csv
 import json
@@ -11,7 +11,7 @@ import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tools"))
+sys.path.insert(0, str(ROOT / "studies"))
 import severity  # noqa: E402
 
 ENV = os.environ | {"MUJOCO_GL": "egl"}
@@ -45,7 +45,7 @@ def test_a_failure_that_changes_nothing_loses_nothing_and_the_episodes_are_paire
 
 def test_the_map_covers_every_mode_leg_and_pair_and_pools_over_teams(team, tmp_path):
     out = tmp_path / "sev"
-    cmd = [sys.executable, str(ROOT / "tools" / "severity.py"), str(team), str(team), "--episodes", "2"]
+    cmd = [sys.executable, str(ROOT / "studies" / "severity.py"), str(team), str(team), "--episodes", "2"]
     proc = subprocess.run([*cmd, "--workers", "2", "--out-dir", str(out)], env=ENV, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
     rows = list(csv.DictReader(open(out / "severity.csv")))
@@ -67,7 +67,7 @@ def test_a_team_measured_before_is_read_back_and_writes_the_same_map(team, tmp_p
     """The cache in <out-dir>/teams/: the same team file with the same options is not played again, and the
     map it writes is byte-identical; other --episodes measure it afresh."""
     out = tmp_path / "sev"
-    cmd = [sys.executable, str(ROOT / "tools" / "severity.py"), str(team), "--episodes", "2", "--out-dir", str(out)]
+    cmd = [sys.executable, str(ROOT / "studies" / "severity.py"), str(team), "--episodes", "2", "--out-dir", str(out)]
     first = subprocess.run(cmd, env=ENV, capture_output=True, text=True, check=True)
     assert "read back" not in first.stdout and len(list((out / "teams").glob("*.json"))) == 1
     names = ["severity.md", "severity.csv", "severity.jsonl"]
@@ -90,7 +90,7 @@ def test_a_file_that_is_not_a_malfunction_pt_is_a_one_line_error(tmp_path):
     bad = tmp_path / "x.pt"
     bad.write_text("not a checkpoint")
     out = tmp_path / "sev"
-    cmd = [sys.executable, str(ROOT / "tools" / "severity.py"), str(bad), "--out-dir", str(out)]
+    cmd = [sys.executable, str(ROOT / "studies" / "severity.py"), str(bad), "--out-dir", str(out)]
     proc = subprocess.run(cmd, env=ENV, capture_output=True, text=True)
     assert proc.returncode == 2 and proc.stderr.startswith("error: ") and proc.stderr.count("\n") == 1
     assert not out.exists()  # nothing written

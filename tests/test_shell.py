@@ -286,7 +286,7 @@ BRANCH_TAGS = ("charts/episodic_return", "eval/team_return")
 
 def shown(folder, tag: str) -> list[tuple[int, float]]:
     """(step, value) of a tag as EventAccumulator.Scalars gives them for a run folder (as tools/compare.py,
-    tools/same_logs.py and tools/return_calibration.py read them): a resume's superseded points purged."""
+    tools/same_logs.py and studies/return_calibration.py read them): a resume's superseded points purged."""
     accumulator = EventAccumulator(str(folder))
     accumulator.Reload()
     if tag not in accumulator.Tags()["scalars"]:
@@ -362,7 +362,7 @@ def test_every_name_assigned_in_the_main_block_is_read(script):
 # --- 11. style gates of the issue's "done when" -------------------------------------------------------------
 @pytest.mark.parametrize("script", [*SCRIPTS, "gridworld_seeds.py"])
 def test_a_script_has_no_fmt_skip_and_no_line_over_120_characters(script):
-    """Fault 11: the scripts hid long lines behind `# fmt: skip`; none may remain, nor a line over 120 characters."""
+    """Fault 11: the scripts hid long lines behind fmt-skip comments; none may remain, nor a line over 120 columns."""
     with open(os.path.join(ROOT, script)) as f:
         lines = f.read().splitlines()
     assert [n for n, line in enumerate(lines, 1) if "fmt: skip" in line] == []

@@ -1,4 +1,4 @@
-"""tools/study.py: the Ant study's per-seed metrics, pooled rows and paired tests, on synthetic logs with
+"""studies/study.py: the Ant study's per-seed metrics, pooled rows and paired tests, on synthetic logs with
 hand-computed numbers."""
 
 import csv
@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tools"))
+sys.path.insert(0, str(ROOT / "studies"))
 import study  # noqa: E402
 
 GRAPH2 = "all|self,agent_1>agent_1:0,agent_1>agent_0:0.3333333333"
@@ -70,7 +70,7 @@ def test_the_study_pairs_each_ca_variant_with_mqf_seed_by_seed(tmp_path):
         write_run(runs, f"study__g2__{seed}", "CA-MQF", seed, [9.0] * 6, graph=GRAPH2)
     write_run(runs, "other__mqf__1", "MQF", 1, [1.0] * 6)
     out = tmp_path / "out"
-    cmd = [sys.executable, str(ROOT / "tools" / "study.py"), "--runs-dir", str(runs), "--include", "study__*"]
+    cmd = [sys.executable, str(ROOT / "studies" / "study.py"), "--runs-dir", str(runs), "--include", "study__*"]
     proc = subprocess.run(
         [*cmd, "--graph-name", f"{GRAPH2}=healthy-legs", "--out-dir", str(out)], capture_output=True, text=True
     )
@@ -180,7 +180,7 @@ def test_collapses_count_runs_whose_final_test_return_falls_below_the_threshold(
 
 def test_no_matching_run_is_a_one_line_error(tmp_path):
     (tmp_path / "runs").mkdir()
-    cmd = [sys.executable, str(ROOT / "tools" / "study.py"), "--runs-dir", str(tmp_path / "runs")]
+    cmd = [sys.executable, str(ROOT / "studies" / "study.py"), "--runs-dir", str(tmp_path / "runs")]
     proc = subprocess.run([*cmd, "--out-dir", str(tmp_path / "out")], capture_output=True, text=True)
     assert proc.returncode == 2 and proc.stderr.startswith("error: ") and proc.stderr.count("\n") == 1
     assert not (tmp_path / "out").exists()

@@ -28,9 +28,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import cli  # noqa: E402
 from report import Run, load_runs, out_of_order, read_jsonl  # noqa: E402  (the same tolerant log reader as the report)
 
 IGNORED = {"run_name", "exp_name", "resume", "save_model", "capture_video", "log_every", "checkpoint_every"}
@@ -79,8 +79,11 @@ def diagnostics(run_dir: Path, split_step: int | None, until_step: float = math.
     events = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
     events.Reload()
     tags = events.Tags()["scalars"]
-    series = {t: [(e.step, e.value) for e in events.Scalars(t) if e.step <= until_step] for t in tags
-              if t.startswith("losses/")}  # fmt: skip
+    series = {
+        t: [(e.step, e.value) for e in events.Scalars(t) if e.step <= until_step]
+        for t in tags
+        if t.startswith("losses/")
+    }
 
     def peak(tag, keep=lambda step: True, f=lambda v: v):
         values = [f(v) for step, v in series.get(tag, []) if keep(step)]
@@ -150,11 +153,20 @@ def main(args: Args) -> None:
             until_step = max((row.get("global_step", 0) for row in r.rows), default=0)
         before, last = r.summary["before"], r.evals[-args.final_k :]
         before = {} if before.get("episode", 0) > (args.until_episode or math.inf) else before
-        final = [float(np.mean([e.get(k, math.nan) for e in last])) if last else math.nan
-                 for k in ("team_return", "origin_distance")]  # fmt: skip
-        rows.append([r.name, *(r.config.get(k) for k in differing), before.get("team_return"),
-                     before.get("origin_distance"), *final,
-                     *diagnostics(folder[id(r)], before.get("global_step"), until_step).values()])  # fmt: skip
+        final = [
+            float(np.mean([e.get(k, math.nan) for e in last])) if last else math.nan
+            for k in ("team_return", "origin_distance")
+        ]
+        rows.append(
+            [
+                r.name,
+                *(r.config.get(k) for k in differing),
+                before.get("team_return"),
+                before.get("origin_distance"),
+                *final,
+                *diagnostics(folder[id(r)], before.get("global_step"), until_step).values(),
+            ]
+        )
         rows[-1] += [last[-1]["episode"] if last else 0] if args.partial else []
     out = Path(args.out_dir or args.runs_dir[0])
     out.mkdir(parents=True, exist_ok=True)
@@ -168,8 +180,4 @@ def main(args: Args) -> None:
 
 
 if __name__ == "__main__":
-    try:
-        main(tyro.cli(Args))
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    cli.run(main, Args)

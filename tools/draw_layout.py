@@ -5,8 +5,6 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-import tyro
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import envs  # noqa: E402
 
@@ -31,8 +29,16 @@ def draw(layout: str, out: str) -> None:
     fig, ax = plt.subplots(figsize=(env.n_cols * 0.9, env.n_rows * 0.9), dpi=100)
     ax.imshow(env.render())
     for name, (r, c) in zip(env.possible_agents, (divmod(p, env.n_cols) for p in env._pos), strict=True):
-        ax.text((c + 0.5) * cell, (r + 0.5) * cell, name, ha="center", va="center", fontsize=7, color="white",
-                fontweight="bold")  # fmt: skip
+        ax.text(
+            (c + 0.5) * cell,
+            (r + 0.5) * cell,
+            name,
+            ha="center",
+            va="center",
+            fontsize=7,
+            color="white",
+            fontweight="bold",
+        )
     ax.set_axis_off()
     fig.tight_layout(pad=0.1)
     fig.savefig(out)
@@ -40,9 +46,6 @@ def draw(layout: str, out: str) -> None:
 
 
 if __name__ == "__main__":
-    try:
-        a = tyro.cli(Args)
-        draw(a.layout, a.out)
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    import cli  # tools/cli.py, beside this file
+
+    cli.run(lambda args: draw(args.layout, args.out), Args)

@@ -92,17 +92,21 @@ def inspect(args: Args) -> dict:
     }
 
 
-if __name__ == "__main__":
-    torch.set_num_threads(1)  # one small forward at a time: a second thread only waits
-    args = tyro.cli(Args)
-    try:
-        r = inspect(args)
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
-    print(f"episode {r['episode']}, the latest {r['n_transitions']} transitions: mean reward {r['mean_reward']:.3f} "
-          f"per step; an episode paid that every step returns {r['constant_reward_return']:.1f} (discounted)")  # fmt: skip
+def main(args: Args) -> None:
+    """Print inspect's numbers: the latest transitions' rewards, then each agent's Q values."""
+    r = inspect(args)
+    print(
+        f"episode {r['episode']}, the latest {r['n_transitions']} transitions: mean reward {r['mean_reward']:.3f} "
+        f"per step; an episode paid that every step returns {r['constant_reward_return']:.1f} (discounted)"
+    )
     print("agent    Q(taken)   max Q   target max Q   greedy |a|")
     for j in range(len(r["q_taken"])):
-        print(f"{j:>5} {r['q_taken'][j]:>11.1f} {r['max_q'][j]:>7.1f} {r['target_max_q'][j]:>14.1f} "
-              f"{r['greedy_abs_action'][j]:>12.2f}")  # fmt: skip
+        q = f"{r['q_taken'][j]:>11.1f} {r['max_q'][j]:>7.1f} {r['target_max_q'][j]:>14.1f}"
+        print(f"{j:>5} {q} {r['greedy_abs_action'][j]:>12.2f}")
+
+
+if __name__ == "__main__":
+    import cli  # tools/cli.py, beside this file
+
+    torch.set_num_threads(1)  # one small forward at a time: a second thread only waits
+    cli.run(main, Args)

@@ -21,6 +21,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering for the Ant
 
+import ant_env  # noqa: E402
 import envs  # noqa: E402
 
 SCRIPTS = ("idqn.py", "vdn_ca.py", "iqf_mqf_ca.py", "maddpg.py")
@@ -95,31 +96,28 @@ def main() -> None:
     )
     parser.add_argument("--seed", type=int, default=0, help="the Ant episodes' seeds and the action samples")
     parser.add_argument("--healthy", action="store_true", help="play without the malfunction")
-    cli = parser.parse_args()
+    opt = parser.parse_args()
+    module, saved = load(opt.path)
+    if opt.out and os.path.isdir(opt.out):
+        raise ValueError(f"--out {opt.out} is a folder: name the .gif or .mp4 file to write")
+    if opt.out and os.path.splitext(opt.out)[1].lower() not in (".gif", ".mp4"):
+        raise ValueError(f"--out {opt.out}: use a .gif or .mp4 file")
+    if opt.episodes < 1:
+        raise ValueError("--episodes must be >= 1")
     try:
-        module, saved = load(cli.path)
-        if cli.out and os.path.splitext(cli.out)[1].lower() not in (".gif", ".mp4"):
-            raise ValueError(f"--out {cli.out}: use a .gif or .mp4 file")
-        if cli.episodes < 1:
-            raise ValueError("--episodes must be >= 1")
+        play(opt, module, saved)
     except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
-    try:
-        play(cli, module, saved)
-    except ValueError as e:
-        print(f"error: {cli.path}: {e}", file=sys.stderr)
-        sys.exit(2)
+        raise ValueError(f"{opt.path}: {e}") from None
 
 
-def play(cli: argparse.Namespace, module, saved: dict) -> None:
+def play(opt: argparse.Namespace, module, saved: dict) -> None:
     """Play (and film) the saved policy; ValueError where the saved weights do not fit the run's networks."""
     args, loop = module.Args(**saved["args"]), saved.get("loop", {})
     # model.pt says whether the run had failed by its end; a checkpoint's loop state says it by its phase
-    malfunction = not cli.healthy and saved.get("malfunction", loop.get("phase", "before") != "before")
+    malfunction = not opt.healthy and saved.get("malfunction", loop.get("phase", "before") != "before")
     malfunction = malfunction and "joint_angles" not in saved  # malfunction.pt: the moment before the failure
     episode = saved.get("episode", loop.get("episode", 0))
-    frames = [] if cli.out else None
+    frames = [] if opt.out else None
 
     def failed(agents) -> list:
         """The agents failed by the saved episode (a checkpoint lists them; a model.pt's run had all failed)."""
@@ -131,30 +129,41 @@ def play(cli: argparse.Namespace, module, saved: dict) -> None:
         return [agent for at, agent in schedule if agent and at <= episode]
 
     if module.__name__ in ("idqn", "vdn_ca"):
-        env = envs.make_gridworld(layout=args.layout, max_steps=args.max_steps, push_reward=args.push_reward,
-                                  render_mode="rgb_array")  # fmt: skip
+        env = envs.make_gridworld(
+            layout=args.layout, max_steps=args.max_steps, push_reward=args.push_reward, render_mode="rgb_array"
+        )
         env.set_malfunction(failed(env.possible_agents), args.malfunction_mode)
-        returns, length, consumed = envs.greedy_episode(env, policy(module, saved, env, cli.seed), frames)
+        returns, length, consumed = envs.greedy_episode(env, policy(module, saved, env, opt.seed), frames)
         per_agent = ", ".join(f"{a} {r:+.0f}" for a, r in zip(env.possible_agents, returns, strict=True))
-        print(f"{saved.get('method', module.__name__)}, malfunction: {malfunction}; {length} steps: {per_agent}; "
-              f"team {returns.sum():+.0f}")  # fmt: skip
+        print(
+            f"{saved.get('method', module.__name__)}, malfunction: {malfunction}; {length} steps: {per_agent}; "
+            f"team {returns.sum():+.0f}"
+        )
     else:
-        env = envs.make_ant(scenario=args.scenario, agent_conf=args.agent_conf, agent_obsk=args.agent_obsk,
-                            max_episode_steps=args.max_episode_steps, render_mode="rgb_array")  # fmt: skip
+        env = ant_env.make_ant(
+            scenario=args.scenario,
+            agent_conf=args.agent_conf,
+            agent_obsk=args.agent_obsk,
+            max_episode_steps=args.max_episode_steps,
+            render_mode="rgb_array",
+        )
         if malfunction:  # the failed legs as the run left them: a locked one where it was held
             lock_angles = saved.get("lock_angles", loop.get("lock_angles"))
             env.set_malfunction(failed(env.agents), args.malfunction_mode, lock_angles, args.malfunction_strength)
-        result = envs.evaluate_team(env, policy(module, saved, env, cli.seed), cli.episodes, cli.seed, 1)
-        if cli.out:  # the first of those episodes again, filmed
-            envs.evaluate_team(env, policy(module, saved, env, cli.seed), 1, cli.seed, 1, frames)
-        print(f"{saved.get('method', module.__name__)}, malfunction: {bool(malfunction)}; {cli.episodes} episodes: "
-              f"team return {result['team_return']:.2f}, distance from the origin {result['origin_distance']:.2f} m")  # fmt: skip
-    if cli.out:
-        envs.save_animation(
-            frames, cli.out, fps=2 if module.__name__ in ("idqn", "vdn_ca") else 20
-        )  # Ant: 0.05 s a step
-        print(f"wrote {cli.out}")
+        result = ant_env.evaluate_team(env, policy(module, saved, env, opt.seed), opt.episodes, opt.seed, 1)
+        if opt.out:  # the first of those episodes again, filmed
+            ant_env.evaluate_team(env, policy(module, saved, env, opt.seed), 1, opt.seed, 1, frames)
+        print(
+            f"{saved.get('method', module.__name__)}, malfunction: {bool(malfunction)}; {opt.episodes} episodes: "
+            f"team return {result['team_return']:.2f}, distance from the origin {result['origin_distance']:.2f} m"
+        )
+    if opt.out:
+        fps = 2 if module.__name__ in ("idqn", "vdn_ca") else 20  # the Ant: 0.05 s a step
+        envs.save_animation(frames, opt.out, fps=fps)
+        print(f"wrote {opt.out}")
 
 
 if __name__ == "__main__":
-    main()
+    import cli  # tools/cli.py, beside this file
+
+    cli.run(main)

@@ -35,7 +35,8 @@ bad option: a one-line "error: ..." and exit status 2.
 The work is split by what it makes: report_stats.py (t CIs, Wilson, bootstraps, censored quantiles, IQM,
 the recovery metrics), report_logs.py (Run, reading and grouping the logs), report_tables.py (the tables,
 Markdown and CSV) and report_figures.py (the PNGs). This module is the command line, and re-exports their
-names: `from report import X` (tools/ on sys.path) and `from tools.report import X` both work.
+names: `from report import X` (tools/ on sys.path, as studies/ have it) and, from the checkout's root,
+`from tools.report import X` both work.
 """
 
 from __future__ import annotations
@@ -44,12 +45,11 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import tyro
-
 # tools/ on sys.path, so that its modules import alike when this is run as a script and imported as tools.report.
-# Everything below is re-exported (F401): compare.py, sensitivity.py, curve_spread.py, detection_report.py and the
-# tests import these names from report / tools.report.
+# Everything below is re-exported (F401): compare.py, studies/sensitivity.py, studies/curve_spread.py,
+# studies/detection_report.py and the tests import these names from report / tools.report.
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import cli  # noqa: E402
 from report_figures import (  # noqa: E402, F401
     AGENT_COLORS,
     METHOD_COLORS,
@@ -166,6 +166,8 @@ def report(args: Args) -> list[Path]:
         )
     groups = group_runs(runs)
     out = Path(args.out_dir or "results")
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out-dir {out} is a file, not a folder")
     held = [f for f in ("table1.md", "table2.md", "recovery.md", "runs.csv") if (out / f).exists()]
     if args.out_dir is None and held and not args.force:
         hint = f"pass --out-dir {out} to overwrite them, another --out-dir, or --force"
@@ -202,8 +204,4 @@ def report(args: Args) -> list[Path]:
 
 
 if __name__ == "__main__":
-    try:
-        report(tyro.cli(Args))
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    cli.run(report, Args)

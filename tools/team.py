@@ -1,12 +1,12 @@
 """A trained Ant team cut out of a malfunction.pt: its greedy policy, options and joint angles, a few MB.
 
 A malfunction.pt holds the whole replay memory (about 700 MB for an Ant run at episode 8000), too much to
-commit, and a session's files outside git may not survive it. The team file keeps what tools/severity.py
+commit, and a session's files outside git may not survive it. The team file keeps what studies/severity.py
 needs (the acting network, the options, the joint angles at the branch point), so the severity map can be
 measured again from a commit; branching a run still needs the full malfunction.pt.
 
     python tools/team.py runs/ant__mqf__4/malfunction.pt results/ant_study/teams/ant__mqf__4.pt
-    python tools/severity.py results/ant_study/teams/ant__mqf__*.pt --episodes 200 --out-dir results/severity
+    python studies/severity.py results/ant_study/teams/ant__mqf__*.pt --episodes 200 --out-dir results/severity
 """
 
 from __future__ import annotations
@@ -61,5 +61,6 @@ def main(args: Args) -> None:
 
 
 if __name__ == "__main__":
-    with experiment.one_line_errors():  # bad input: one `error:` line, exit 2
-        main(tyro.cli(Args))
+    import cli  # tools/cli.py, beside this file
+
+    cli.run(main, Args)

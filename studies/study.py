@@ -1,8 +1,8 @@
 """The Ant study's comparison (issue 36): MQF against CA-MQF branched from the same trained teams, per failure,
 seed by seed and pooled, with paired tests across seeds.
 
-    python tools/study.py --runs-dir runs --include "study__*" --out-dir results/ant_study
-    python tools/study.py --runs-dir runs --graph-name "all|self,agent_1>agent_1:0,...=healthy-legs"
+    python studies/study.py --runs-dir runs --include "study__*" --out-dir results/ant_study
+    python studies/study.py --runs-dir runs --graph-name "all|self,agent_1>agent_1:0,...=healthy-legs"
 
 A run is grouped by its failure (config.json's malfunction agent, mode and strength, and its later
 malfunctions: "lock agent_0 + agent_3@8001" is a second leg failing one episode later), its method (MQF, CA-MQF;
@@ -38,16 +38,15 @@ import csv
 import fnmatch
 import json
 import math
-import os
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import tyro
 from scipy import stats
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))  # tools/: report's helpers, cli
+import cli  # noqa: E402
 from report_stats import censored_quantiles, mean_ci, wilson  # noqa: E402
 
 WINDOW, REGAIN = 5, 0.9  # evals averaged before / after the failure and at the end; the share to regain
@@ -315,6 +314,11 @@ def figure(runs: list[dict], out: Path) -> None:
 
 
 def main(args: Args) -> None:
+    if not math.isfinite(args.collapse_return):
+        raise ValueError(f"--collapse-return must be a finite number, got {args.collapse_return}")
+    unlabelled = [entry for entry in args.graph_name if "=" not in entry]
+    if unlabelled:
+        raise ValueError(f"--graph-name takes GRAPH=LABEL, got {unlabelled[0]!r}")
     runs = load(args)
     if not runs:
         raise ValueError(f"no Ant run with eval rows in {args.runs_dir} matches {args.include}")
@@ -326,8 +330,4 @@ def main(args: Args) -> None:
 
 
 if __name__ == "__main__":
-    try:
-        main(tyro.cli(Args))
-    except (ValueError, OSError, KeyError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    cli.run(main, Args, (ValueError, OSError, KeyError))

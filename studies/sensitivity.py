@@ -2,7 +2,7 @@
 
     python tools/runner.py --script vdn_ca.py --seeds 1 2 3 4 5 --grid relational-graph=vdn,green_priority \\
         learning-rate=1e-3,3e-4 td-loss=squared,huber --name-prefix sens --workers 2     # (and the other cells)
-    python tools/sensitivity.py --runs-dir runs results/runs --out-dir results/sensitivity
+    python studies/sensitivity.py --runs-dir runs results/runs --out-dir results/sensitivity
 
 Reads every complete grid-world run under the --runs-dir folders (config.json, summary.json, eval.jsonl),
 groups them into cells by (learning rate, TD loss, push reward) and method (IDQN, VDN, CA-VDN), and writes
@@ -34,10 +34,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import tyro
 from scipy import stats
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))  # tools/: report's helpers, cli
+import cli  # noqa: E402
 from report import censored_quantiles, load_runs, md_table, recovery_metrics, wilson, write_csv  # noqa: E402
 
 
@@ -68,9 +68,14 @@ def run_outcome(summary: dict, rows: list[dict], agent: str, malfunction_episode
     """One run's numbers: rescued and collapsed at the end, before-test return, first rescue, share."""
     after = summary["after"]
     metrics = recovery_metrics(rows, malfunction_episode, agent=agent)
-    return {"rescued": bool(after.get("consumed", {}).get(agent)), "collapsed": float(after["team_return"]) < 0,
-            "before": float(summary["before"]["team_return"]), "after": float(after["team_return"]),
-            "first_rescue": metrics["first_rescue"], "rescue_share": metrics["rescue_share"]}  # fmt: skip
+    return {
+        "rescued": bool(after.get("consumed", {}).get(agent)),
+        "collapsed": float(after["team_return"]) < 0,
+        "before": float(summary["before"]["team_return"]),
+        "after": float(after["team_return"]),
+        "first_rescue": metrics["first_rescue"],
+        "rescue_share": metrics["rescue_share"],
+    }
 
 
 def rate_text(k: int, n: int) -> str:
@@ -118,8 +123,17 @@ def cell_name(cell) -> str:
 
 
 def tables(cells: dict):
-    header = ["Cell", "Method", "n", "Rescued at the end", "Collapsed at the end (return < 0)",
-              "Below 0 already before the malfunction", "Before-test team return: mean", "Episodes to the first rescue: median [IQR]", "Share of evals rescued"]  # fmt: skip
+    header = [
+        "Cell",
+        "Method",
+        "n",
+        "Rescued at the end",
+        "Collapsed at the end (return < 0)",
+        "Below 0 already before the malfunction",
+        "Before-test team return: mean",
+        "Episodes to the first rescue: median [IQR]",
+        "Share of evals rescued",
+    ]
     rows, csv_rows = [], []
     for cell, methods in cells.items():
         for m in METHODS:
@@ -130,16 +144,67 @@ def tables(cells: dict):
             first = np.array([o["first_rescue"] for o in out])
             share, before = np.mean([o["rescue_share"] for o in out]), np.mean([o["before"] for o in out])
             early = sum(o["before"] < 0 for o in out)
-            rows.append([cell_name(cell), m, n, rate_text(k, n), rate_text(c, n), f"{early}/{n}", f"{before:.1f}",
-                         first_rescue_text(first), f"{share:.2f}"])  # fmt: skip
+            rows.append(
+                [
+                    cell_name(cell),
+                    m,
+                    n,
+                    rate_text(k, n),
+                    rate_text(c, n),
+                    f"{early}/{n}",
+                    f"{before:.1f}",
+                    first_rescue_text(first),
+                    f"{share:.2f}",
+                ]
+            )
             q1, med, q3 = censored_quantiles(first)
-            csv_rows.append([*cell, m, n, k, *wilson(k, n), c, *wilson(c, n), early, before, med, q1, q3,
-                             int(np.sum(~np.isfinite(first))), share])  # fmt: skip
-    cols = ["learning_rate", "td_loss", "push_reward", "method", "n", "rescued", "rescued_lo", "rescued_hi",
-            "collapsed", "collapsed_lo", "collapsed_hi", "below_zero_before", "before_mean", "first_rescue_median", "first_rescue_q1",
-            "first_rescue_q3", "never_rescued", "rescue_share"]  # fmt: skip
-    vs_header = ["Cell", "Rescued CA-VDN / VDN", "Fisher p", "First rescue median CA-VDN / VDN", "Mann-Whitney p",
-                 "VDN collapses after a healthy start (most runs)", "Paper's picture (VDN collapses, CA-VDN rescues)"]  # fmt: skip
+            csv_rows.append(
+                [
+                    *cell,
+                    m,
+                    n,
+                    k,
+                    *wilson(k, n),
+                    c,
+                    *wilson(c, n),
+                    early,
+                    before,
+                    med,
+                    q1,
+                    q3,
+                    int(np.sum(~np.isfinite(first))),
+                    share,
+                ]
+            )
+    cols = [
+        "learning_rate",
+        "td_loss",
+        "push_reward",
+        "method",
+        "n",
+        "rescued",
+        "rescued_lo",
+        "rescued_hi",
+        "collapsed",
+        "collapsed_lo",
+        "collapsed_hi",
+        "below_zero_before",
+        "before_mean",
+        "first_rescue_median",
+        "first_rescue_q1",
+        "first_rescue_q3",
+        "never_rescued",
+        "rescue_share",
+    ]
+    vs_header = [
+        "Cell",
+        "Rescued CA-VDN / VDN",
+        "Fisher p",
+        "First rescue median CA-VDN / VDN",
+        "Mann-Whitney p",
+        "VDN collapses after a healthy start (most runs)",
+        "Paper's picture (VDN collapses, CA-VDN rescues)",
+    ]
     vs_rows, vs_csv = [], []
     for cell, methods in cells.items():
         if not {"VDN", "CA-VDN"} <= set(methods):
@@ -153,17 +218,40 @@ def tables(cells: dict):
         picture = collapses and k_ca > len(ca) / 2
         med = lambda t: censored_quantiles(np.array(t))[1]  # noqa: E731
         show = lambda x: "never" if not math.isfinite(x) else f"{x:.0f}"  # noqa: E731
-        vs_rows.append([cell_name(cell), f"{k_ca}/{len(ca)} vs {k_vdn}/{len(vdn)}", f"{fisher:.3f}",
-                        f"{show(med(t_ca))} vs {show(med(t_vdn))}", f"{p_mw:.3f}", "yes" if collapses else "no",
-                        "yes" if picture else "no"])  # fmt: skip
+        vs_rows.append(
+            [
+                cell_name(cell),
+                f"{k_ca}/{len(ca)} vs {k_vdn}/{len(vdn)}",
+                f"{fisher:.3f}",
+                f"{show(med(t_ca))} vs {show(med(t_vdn))}",
+                f"{p_mw:.3f}",
+                "yes" if collapses else "no",
+                "yes" if picture else "no",
+            ]
+        )
         vs_csv.append([*cell, k_ca, len(ca), k_vdn, len(vdn), fisher, med(t_ca), med(t_vdn), p_mw, collapses, picture])
-    vs_cols = ["learning_rate", "td_loss", "push_reward", "ca_rescued", "ca_n", "vdn_rescued", "vdn_n", "fisher_p",
-               "ca_first_rescue_median", "vdn_first_rescue_median", "mann_whitney_p", "vdn_collapses", "paper_picture"]  # fmt: skip
-    note = ("Rescued: the failed agent consumed a resource in the run's final greedy test episode; collapsed: "
-            "that episode's team return was below 0. k/n with 95% Wilson intervals. First rescue: episodes from "
-            "the malfunction to the first greedy eval with the rescue; runs that never rescue are censored "
-            "(later than every run that did). Fisher's exact test on the rescue counts, Mann-Whitney on the "
-            "first-rescue times (two-sided); with 5 seeds a cell only shows large effects.")  # fmt: skip
+    vs_cols = [
+        "learning_rate",
+        "td_loss",
+        "push_reward",
+        "ca_rescued",
+        "ca_n",
+        "vdn_rescued",
+        "vdn_n",
+        "fisher_p",
+        "ca_first_rescue_median",
+        "vdn_first_rescue_median",
+        "mann_whitney_p",
+        "vdn_collapses",
+        "paper_picture",
+    ]
+    note = (
+        "Rescued: the failed agent consumed a resource in the run's final greedy test episode; collapsed: "
+        "that episode's team return was below 0. k/n with 95% Wilson intervals. First rescue: episodes from "
+        "the malfunction to the first greedy eval with the rescue; runs that never rescue are censored "
+        "(later than every run that did). Fisher's exact test on the rescue counts, Mann-Whitney on the "
+        "first-rescue times (two-sided); with 5 seeds a cell only shows large effects."
+    )
     md = "\n\n".join(["**Grid-world sensitivity: each cell and method.**", md_table(header, rows), note])
     vs_md = "\n\n".join(["**CA-VDN against VDN, cell by cell.**", md_table(vs_header, vs_rows), note])
     return (md, cols, csv_rows), (vs_md, vs_cols, vs_csv)
@@ -190,33 +278,63 @@ def paired_outcomes(cells: dict, keep=lambda cell, pair: True) -> dict:
             t_ca, t_vdn = (math.inf if math.isnan(o["first_rescue"]) else o["first_rescue"] for o in (ca, v))
             ca_first, vdn_first = ca_first + (t_ca < t_vdn), vdn_first + (t_vdn < t_ca)
     binomial = lambda k, m: float(stats.binomtest(k, m).pvalue) if m else 1.0  # noqa: E731
-    return {"pairs": n, "both": both, "ca_only": ca_only, "vdn_only": vdn_only, "neither": n - both - ca_only - vdn_only,
-            "mcnemar_p": binomial(ca_only, ca_only + vdn_only), "ca_first": ca_first, "vdn_first": vdn_first,
-            "ties": n - ca_first - vdn_first, "sign_p": binomial(ca_first, ca_first + vdn_first),
-            "ca_only_collapsed": ca_collapsed, "vdn_only_collapsed": vdn_collapsed,
-            "collapse_mcnemar_p": binomial(ca_collapsed, ca_collapsed + vdn_collapsed)}  # fmt: skip
+    return {
+        "pairs": n,
+        "both": both,
+        "ca_only": ca_only,
+        "vdn_only": vdn_only,
+        "neither": n - both - ca_only - vdn_only,
+        "mcnemar_p": binomial(ca_only, ca_only + vdn_only),
+        "ca_first": ca_first,
+        "vdn_first": vdn_first,
+        "ties": n - ca_first - vdn_first,
+        "sign_p": binomial(ca_first, ca_first + vdn_first),
+        "ca_only_collapsed": ca_collapsed,
+        "vdn_only_collapsed": vdn_collapsed,
+        "collapse_mcnemar_p": binomial(ca_collapsed, ca_collapsed + vdn_collapsed),
+    }
 
 
 def pooled_table(cells: dict):
     default = tuple(DEFAULTS.values())
-    subsets = [("every cell", lambda cell, pair: True),
-               ("the non-default cells", lambda cell, pair: cell != default),
-               ("healthy before the malfunction (before-test >= 0)", lambda cell, pair: pair[0]["before"] >= 0)]  # fmt: skip
-    header = ["Pairs", "n", "Rescued at the end: both / CA-VDN only / VDN only / neither", "McNemar p",
-              "First to rescue: CA-VDN / VDN / tie", "Sign test p",
-              "Collapsed at the end (return < 0): CA-VDN only / VDN only", "McNemar p (collapse)"]  # fmt: skip
+    subsets = [
+        ("every cell", lambda cell, pair: True),
+        ("the non-default cells", lambda cell, pair: cell != default),
+        ("healthy before the malfunction (before-test >= 0)", lambda cell, pair: pair[0]["before"] >= 0),
+    ]
+    header = [
+        "Pairs",
+        "n",
+        "Rescued at the end: both / CA-VDN only / VDN only / neither",
+        "McNemar p",
+        "First to rescue: CA-VDN / VDN / tie",
+        "Sign test p",
+        "Collapsed at the end (return < 0): CA-VDN only / VDN only",
+        "McNemar p (collapse)",
+    ]
     rows, csv_rows = [], []
     for name, keep in subsets:
         o = paired_outcomes(cells, keep)
-        rows.append([name, o["pairs"], f"{o['both']} / {o['ca_only']} / {o['vdn_only']} / {o['neither']}",
-                     f"{o['mcnemar_p']:.2g}", f"{o['ca_first']} / {o['vdn_first']} / {o['ties']}", f"{o['sign_p']:.2g}",
-                     f"{o['ca_only_collapsed']} / {o['vdn_only_collapsed']}", f"{o['collapse_mcnemar_p']:.2g}"])  # fmt: skip
+        rows.append(
+            [
+                name,
+                o["pairs"],
+                f"{o['both']} / {o['ca_only']} / {o['vdn_only']} / {o['neither']}",
+                f"{o['mcnemar_p']:.2g}",
+                f"{o['ca_first']} / {o['vdn_first']} / {o['ties']}",
+                f"{o['sign_p']:.2g}",
+                f"{o['ca_only_collapsed']} / {o['vdn_only_collapsed']}",
+                f"{o['collapse_mcnemar_p']:.2g}",
+            ]
+        )
         csv_rows.append([name, *o.values()])
-    note = ("A pair is one seed of one cell run with both graphs: VDN and CA-VDN share that seed's training up to "
-            "the malfunction (their before-tests are identical), so the pair isolates the graph. Exact McNemar: "
-            "two-sided binomial test of the discordant pairs (CA-VDN only against VDN only), for the rescue and "
-            "for the collapse at the end; sign test: the same on who rescued first, ties left out. Cells are "
-            "pooled, so this asks whether CA-VDN is ahead across settings, not in any one of them.")  # fmt: skip
+    note = (
+        "A pair is one seed of one cell run with both graphs: VDN and CA-VDN share that seed's training up to "
+        "the malfunction (their before-tests are identical), so the pair isolates the graph. Exact McNemar: "
+        "two-sided binomial test of the discordant pairs (CA-VDN only against VDN only), for the rescue and "
+        "for the collapse at the end; sign test: the same on who rescued first, ties left out. Cells are "
+        "pooled, so this asks whether CA-VDN is ahead across settings, not in any one of them."
+    )
     md = "\n\n".join(["**CA-VDN against VDN, all cells pooled, paired by seed.**", md_table(header, rows), note])
     return md, ["pairs_of", *paired_outcomes({}).keys()], csv_rows
 
@@ -258,8 +376,9 @@ def main(args: Args) -> list[Path]:
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written = []
-    for name, (md, header, rows) in zip(("sensitivity", "versus", "pooled"), (*tables(cells), pooled_table(cells)),
-                                        strict=True):  # fmt: skip
+    for name, (md, header, rows) in zip(
+        ("sensitivity", "versus", "pooled"), (*tables(cells), pooled_table(cells)), strict=True
+    ):
         (out / f"{name}.md").write_text(md + "\n")
         write_csv(out / f"{name}.csv", header, rows)
         written += [out / f"{name}.md", out / f"{name}.csv"]
@@ -272,8 +391,4 @@ def main(args: Args) -> list[Path]:
 
 
 if __name__ == "__main__":
-    try:
-        main(tyro.cli(Args))
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    cli.run(main, Args)

@@ -3,7 +3,7 @@ and which runs wrote the very same log.
 
     python tools/runner.py --protocol gridworld --workers 3 --workdir /tmp/table1     # the 30 runs again
     python tools/report.py --runs-dir /tmp/table1/runs --out-dir results/table1_batched
-    python tools/agreement.py results results/table1_batched --runs results/runs /tmp/table1/runs \
+    python studies/agreement.py results results/table1_batched --runs results/runs /tmp/table1/runs \
         --out results/table1_batched/agreement.md
 
 Per Table I cell (phase x agent x method): both means with their 95% t intervals over seeds and whether the
@@ -25,6 +25,9 @@ from pathlib import Path
 
 import tyro
 from scipy.stats import fisher_exact, mannwhitneyu
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))  # tools/: report's helpers, cli
+import cli  # noqa: E402
 
 
 @dataclass
@@ -159,8 +162,4 @@ def main(args: Args) -> None:
 
 
 if __name__ == "__main__":
-    try:
-        main(tyro.cli(Args))
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    cli.run(main, Args)

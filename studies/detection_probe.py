@@ -1,15 +1,15 @@
 """How well ant_detection.py's detector finds a failed leg of a trained team, offline (no learning).
 
-    python tools/detection_probe.py policy runs/mqf_1/malfunction.pt --out results/detection_ant/policy_1.json
-    python tools/detection_probe.py replay runs/ca-mqf_2/checkpoint.pt --failure-step 613884
+    python studies/detection_probe.py policy runs/mqf_1/malfunction.pt --out results/detection_ant/policy_1.json
+    python studies/detection_probe.py replay runs/ca-mqf_2/checkpoint.pt --failure-step 613884
 
 policy: the checkpoint's greedy policy (an iqf_mqf_ca.py malfunction.pt, model.pt or checkpoint.pt) acts with
 its training exploration noise; the detector is fitted as the scripts fit it, on the checkpoint's replay (the
 FIT_WINDOW transitions ending FIT_MARGIN steps before its end); then --healthy-episodes healthy episodes count
 false alarms, and for each leg mode --failure-episodes episodes with --agent's leg failed give the steps to
 the first alarm and the agent it names (the statistics restart for each mode). A crossing (of either score)
-becomes an alarm only once the --confirm-steps steps after it confirm it (ant_detection.py), so an alarm's step and the step
-its score crossed are both given; --confirm-steps 0 probes the detector as it was before confirmation.
+becomes an alarm only once the --confirm-steps steps after it confirm it (ant_detection.py), so an alarm's
+step and the step its score crossed are both given; --confirm-steps 0 probes the detector as it was before confirmation.
 replay: the scripts' refit protocol (a refit every REFIT_EVERY episodes, taken as REFIT_EVERY x
 max_episode_steps steps) replayed over a checkpoint's replay memory that spans the failure at --failure-step
 (the global step of the run's "before" test row): false alarms before it, the first alarm after it; without
@@ -34,15 +34,24 @@ import numpy as np
 import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
+sys.path[:0] = [ROOT, os.path.join(ROOT, "tools")]  # the repository's modules, and tools/cli.py
+import cli  # noqa: E402
+
 import ant_detection  # noqa: E402
 import ant_env  # noqa: E402
 import iqf_mqf_ca as qf_script  # noqa: E402
 
 # (key, mode, strength): the leg modes probed, noisy at the scripts' default std and (last, so that the others
 # play as they did before each was added) at twice it, then between the two (where the detector's limit lies)
-MODES = (("zero", "zero", None), ("weak", "weak", 0.25), ("noisy", "noisy", 0.5), ("reversed", "reversed", None),
-         ("lock", "lock", None), ("noisy_1.0", "noisy", 1.0), ("noisy_0.75", "noisy", 0.75))  # fmt: skip
+MODES = (
+    ("zero", "zero", None),
+    ("weak", "weak", 0.25),
+    ("noisy", "noisy", 0.5),
+    ("reversed", "reversed", None),
+    ("lock", "lock", None),
+    ("noisy_1.0", "noisy", 1.0),
+    ("noisy_0.75", "noisy", 0.75),
+)
 WINDOW_MODES = (("noisy", "noisy", 0.5), ("noisy_0.4", "noisy", 0.4))  # and healthy: the window test's margins
 
 
@@ -55,8 +64,9 @@ def load(path: str) -> dict:
         raise ValueError(f"{path} is not a checkpoint this tool reads ({str(e).splitlines()[0][:120]})") from None
     found = (saved.get("script"), saved.get("format"))
     if found != (qf_script.SCRIPT, qf_script.CHECKPOINT_FORMAT):
-        raise ValueError(f"{path} is from {found[0]} format {found[1]}, not {qf_script.SCRIPT} format "
-                         f"{qf_script.CHECKPOINT_FORMAT}")  # fmt: skip
+        raise ValueError(
+            f"{path} is from {found[0]} format {found[1]}, not {qf_script.SCRIPT} format {qf_script.CHECKPOINT_FORMAT}"
+        )
     if "memory" not in saved:
         raise ValueError(f"{path} holds no replay memory (use a malfunction.pt or checkpoint.pt)")
     return saved
@@ -91,13 +101,23 @@ def refit_evidence(detector: ant_detection.DynamicsDetector, agents: list[str], 
     ratio and spread shift (ant_detection.DynamicsDetector.refit_evidence)."""
     window = min(steps[0].shape[1], max(detector.confirm_steps, 300))
     gain, shift = detector.refit_evidence(*(part[:, :window] for part in steps))
-    return {"steps": window, "gain_ratio": dict(zip(agents, np.round(gain, 3).tolist(), strict=True)),
-            "spread_shift": dict(zip(agents, np.round(shift, 3).tolist(), strict=True))}  # fmt: skip
+    return {
+        "steps": window,
+        "gain_ratio": dict(zip(agents, np.round(gain, 3).tolist(), strict=True)),
+        "spread_shift": dict(zip(agents, np.round(shift, 3).tolist(), strict=True)),
+    }
 
 
-def probe_policy(saved: dict, healthy_episodes: int, failure_episodes: int, agent: str, threshold: float,
-                 confirm_steps: int | None = None, window_steps: int | None = None,
-                 window_repeats: int | None = None) -> dict:  # fmt: skip
+def probe_policy(
+    saved: dict,
+    healthy_episodes: int,
+    failure_episodes: int,
+    agent: str,
+    threshold: float,
+    confirm_steps: int | None = None,
+    window_steps: int | None = None,
+    window_repeats: int | None = None,
+) -> dict:
     fields = {f.name for f in dataclasses.fields(qf_script.Args)}
     args = qf_script.Args(**{k: v for k, v in saved["args"].items() if k in fields})
     env = ant_env.make_env(args)
@@ -105,8 +125,9 @@ def probe_policy(saved: dict, healthy_episodes: int, failure_episodes: int, agen
     qf = qf_script.StackedQFunctionals(env.n_agents, env.obs_dim, basis.n_features, args.hidden_size)
     qf.load_state_dict(saved["nets"]["qf"])
     rng, generator = np.random.default_rng(args.seed), torch.Generator().manual_seed(args.seed)
-    detector = ant_detection.DynamicsDetector(env.n_agents, threshold, confirm_steps=confirm_steps,
-                                          window_steps=window_steps, window_repeats=window_repeats)  # fmt: skip
+    detector = ant_detection.DynamicsDetector(
+        env.n_agents, threshold, confirm_steps=confirm_steps, window_steps=window_steps, window_repeats=window_repeats
+    )
     replay = chronological(saved["memory"])
     end = replay["obs"].shape[1] - ant_detection.FIT_MARGIN
     detector.fit(*(replay[k][:, end - ant_detection.FIT_WINDOW : end] for k in ("obs", "actions", "next_obs")))
@@ -144,10 +165,16 @@ def probe_policy(saved: dict, healthy_episodes: int, failure_episodes: int, agen
         env.set_malfunction(None)
         alarms = cusum_alarms(detector, *failed)
         first = alarms[0] if alarms else None
-        out[key] = {"steps": failed[0].shape[1], "first_alarm_step": first and first[0] + 1,
-                    "crossed_step": first and first[3] + 1, "named": first and env.agents[first[1]],
-                    "by": first and first[2], "confirmation": first and detector.confirmation, "alarms": len(alarms),
-                    "rejected": detector.rejected - rejected}  # fmt: skip
+        out[key] = {
+            "steps": failed[0].shape[1],
+            "first_alarm_step": first and first[0] + 1,
+            "crossed_step": first and first[3] + 1,
+            "named": first and env.agents[first[1]],
+            "by": first and first[2],
+            "confirmation": first and detector.confirmation,
+            "alarms": len(alarms),
+            "rejected": detector.rejected - rejected,
+        }
         out[key]["refit"] = refit_evidence(detector, env.agents, failed)
     out["window"], flags = {}, {}  # the scripts' window test (at a refit) on the first window_steps steps of each mode
     for key, mode, strength in (("healthy", None, None), *WINDOW_MODES) if detector.window_steps else ():
@@ -156,8 +183,12 @@ def probe_policy(saved: dict, healthy_episodes: int, failure_episodes: int, agen
         *steps, episodes = window(env, play, agent, mode, strength, detector.window_steps, 0)
         shift = detector.window_test(*steps)
         named = None if detector.crossed_at is None else env.agents[detector.crossed_by]
-        out["window"][key] = {"steps": detector.window_steps, "episodes": episodes, "named": named,
-                              "spread_shift": dict(zip(env.agents, np.round(shift, 3).tolist(), strict=True))}  # fmt: skip
+        out["window"][key] = {
+            "steps": detector.window_steps,
+            "episodes": episodes,
+            "named": named,
+            "spread_shift": dict(zip(env.agents, np.round(shift, 3).tolist(), strict=True)),
+        }
         flags[key] = detector.window_flag
     for key, mode, strength in (("healthy", None, None), *WINDOW_MODES) if detector.window_steps else ():
         for repeat in range(1, detector.window_repeats):  # a flagged leg's next windows, against the same model
@@ -168,7 +199,9 @@ def probe_policy(saved: dict, healthy_episodes: int, failure_episodes: int, agen
             *steps, _ = window(env, play, agent, mode, strength, detector.window_steps, repeat)
             shift = detector.window_test(*steps)
             out["window"][key]["named"] = None if detector.crossed_at is None else env.agents[detector.crossed_by]
-            out["window"][key][f"spread_shift_{repeat + 1}"] = dict(zip(env.agents, np.round(shift, 3).tolist(), strict=True))  # fmt: skip
+            out["window"][key][f"spread_shift_{repeat + 1}"] = dict(
+                zip(env.agents, np.round(shift, 3).tolist(), strict=True)
+            )
             flags[key] = detector.window_flag
     env.close()
     return out
@@ -185,9 +218,15 @@ def window(env, play, agent: str, mode, strength, steps: int, repeat: int):
     return *(np.concatenate(x, 1)[:, :steps] for x in zip(*parts, strict=True)), len(parts)
 
 
-def probe_replay(saved: dict, failure_step: int | None, threshold: float, confirm_steps: int | None = None,
-                 window_steps: int | None = None, tile: bool = False,
-                 window_repeats: int | None = None) -> dict:  # fmt: skip
+def probe_replay(
+    saved: dict,
+    failure_step: int | None,
+    threshold: float,
+    confirm_steps: int | None = None,
+    window_steps: int | None = None,
+    tile: bool = False,
+    window_repeats: int | None = None,
+) -> dict:
     replay = chronological(saved["memory"])
     total = replay["obs"].shape[1]
     first_step = saved["loop"]["global_step"] - total  # the global step of the oldest transition
@@ -197,10 +236,17 @@ def probe_replay(saved: dict, failure_step: int | None, threshold: float, confir
         ant_detection.REFIT_EVERY * saved["args"]["max_episode_steps"],
     )
     if not needed <= failure < total + (failure_step is None):
-        raise ValueError(f"--failure-step {failure_step} is not inside the replay (steps {first_step + needed} to "
-                         f"{first_step + total - 1} can be probed)")  # fmt: skip
-    detector = ant_detection.DynamicsDetector(replay["obs"].shape[0], threshold, confirm_steps=confirm_steps,
-                                          window_steps=window_steps, window_repeats=window_repeats)  # fmt: skip
+        raise ValueError(
+            f"--failure-step {failure_step} is not inside the replay (steps {first_step + needed} to "
+            f"{first_step + total - 1} can be probed)"
+        )
+    detector = ant_detection.DynamicsDetector(
+        replay["obs"].shape[0],
+        threshold,
+        confirm_steps=confirm_steps,
+        window_steps=window_steps,
+        window_repeats=window_repeats,
+    )
     alarms, rejections, evidence, windows, tiled, over = [], [], [], [], [], 0
     for start in range(needed, total, every):
         if detector.window_steps:  # ant_detection.refit: the latest window_steps steps, before the model is refitted
@@ -221,11 +267,15 @@ def probe_replay(saved: dict, failure_step: int | None, threshold: float, confir
         chunk = slice(start, min(start + every, total))
         step = detector.window_steps if tile else 0  # 0: no tiling
         for w in range(start, chunk.stop - step + 1, step) if step else ():
-            tiled.append(detector.refit_evidence(*(replay[k][:, w : w + detector.window_steps] for k in
-                                                   ("obs", "actions", "next_obs")))[1])  # fmt: skip
+            tiled.append(
+                detector.refit_evidence(
+                    *(replay[k][:, w : w + detector.window_steps] for k in ("obs", "actions", "next_obs"))
+                )[1]
+            )
         chunk_rejections = []
-        chunk_alarms = cusum_alarms(detector, *(replay[k][:, chunk] for k in ("obs", "actions", "next_obs")),
-                                    rejections=chunk_rejections)  # fmt: skip
+        chunk_alarms = cusum_alarms(
+            detector, *(replay[k][:, chunk] for k in ("obs", "actions", "next_obs")), rejections=chunk_rejections
+        )
         rejections += [(first_step + start + t, *rest) for t, *rest in chunk_rejections]
         for t, agent, by, crossed in chunk_alarms:  # what a refit on the steps after each crossing sees
             after = slice(
@@ -252,9 +302,12 @@ def probe_replay(saved: dict, failure_step: int | None, threshold: float, confir
         out["window_tests"], out["window_max_shift"] = len(windows), np.round(np.max(windows, 0), 3).tolist()
         out["window_repeats"], out["windows_over_threshold"] = detector.window_repeats, over
     if tiled:  # every window of the replay, not only the one before each refit: how often a leg passes the test
-        out["tiled_windows"] = {"steps": detector.window_steps, "windows": len(tiled),
-                                "max_shift": np.round(np.max(tiled, 0), 3).tolist(),
-                                "legs_over_threshold": int((np.array(tiled) > detector.window_spread).sum())}  # fmt: skip
+        out["tiled_windows"] = {
+            "steps": detector.window_steps,
+            "windows": len(tiled),
+            "max_shift": np.round(np.max(tiled, 0), 3).tolist(),
+            "legs_over_threshold": int((np.array(tiled) > detector.window_spread).sum()),
+        }
     return out
 
 
@@ -267,38 +320,55 @@ def main() -> None:
     parser.add_argument("--healthy-episodes", type=int, default=40, help="policy: healthy episodes")
     parser.add_argument("--failure-episodes", type=int, default=20, help="policy: episodes per leg mode")
     parser.add_argument("--agent", default="agent_1", help="policy: the leg that fails")
-    parser.add_argument("--failure-step", type=int, help="replay: the global step at which the leg failed (none: "
-                        "the whole replay is healthy, as in a malfunction.pt, and only false alarms are counted)")  # fmt: skip
-    parser.add_argument("--confirm-steps", type=int, default=ant_detection.CONFIRM_STEPS,
-                        help="steps after an effect crossing that confirm it (0: every crossing is an alarm)")  # fmt: skip
-    parser.add_argument("--window-steps", type=int, default=ant_detection.WINDOW_STEPS,
-                        help="the window test's length (0: no window test, the detector as before it)")  # fmt: skip
-    parser.add_argument("--window-repeats", type=int, default=ant_detection.WINDOW_REPEATS,
-                        help="successive windows of one leg over the threshold that make the alarm (1: one window)")  # fmt: skip
-    parser.add_argument("--tile-windows", action="store_true", help="replay: also test every --window-steps "
-                        "window of the replay against the model of its refit period (the test's false-alarm odds)")  # fmt: skip
+    parser.add_argument(
+        "--failure-step",
+        type=int,
+        help="replay: the global step at which the leg failed (none: "
+        "the whole replay is healthy, as in a malfunction.pt, and only false alarms are counted)",
+    )
+    parser.add_argument(
+        "--confirm-steps",
+        type=int,
+        default=ant_detection.CONFIRM_STEPS,
+        help="steps after an effect crossing that confirm it (0: every crossing is an alarm)",
+    )
+    parser.add_argument(
+        "--window-steps",
+        type=int,
+        default=ant_detection.WINDOW_STEPS,
+        help="the window test's length (0: no window test, the detector as before it)",
+    )
+    parser.add_argument(
+        "--window-repeats",
+        type=int,
+        default=ant_detection.WINDOW_REPEATS,
+        help="successive windows of one leg over the threshold that make the alarm (1: one window)",
+    )
+    parser.add_argument(
+        "--tile-windows",
+        action="store_true",
+        help="replay: also test every --window-steps "
+        "window of the replay against the model of its refit period (the test's false-alarm odds)",
+    )
     parser.add_argument("--out", help="also write the numbers to this JSON file")
-    cli = parser.parse_args()
-    try:
-        if cli.threshold <= 0 or min(cli.healthy_episodes, cli.failure_episodes) < 1 or min(cli.confirm_steps, cli.window_steps) < 0 or cli.window_repeats < 1:  # fmt: skip
-            raise ValueError("--threshold must be > 0, the episode counts and --window-repeats >= 1, "
-                             "--confirm-steps and --window-steps >= 0")  # fmt: skip
-        saved = load(cli.path)
-        if cli.kind == "policy":
-            result = probe_policy(saved, cli.healthy_episodes, cli.failure_episodes, cli.agent, cli.threshold,
-                                  cli.confirm_steps, cli.window_steps, cli.window_repeats)  # fmt: skip
-        else:
-            result = probe_replay(saved, cli.failure_step, cli.threshold, cli.confirm_steps, cli.window_steps,
-                                  cli.tile_windows, cli.window_repeats)  # fmt: skip
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    opt = parser.parse_args()
+    counts_ok = min(opt.healthy_episodes, opt.failure_episodes) >= 1 and opt.window_repeats >= 1
+    if opt.threshold <= 0 or not counts_ok or min(opt.confirm_steps, opt.window_steps) < 0:
+        message = "--threshold must be > 0, the episode counts and --window-repeats >= 1"
+        raise ValueError(message + ", --confirm-steps and --window-steps >= 0")
+    saved = load(opt.path)
+    steps = opt.confirm_steps, opt.window_steps
+    if opt.kind == "policy":
+        episodes = opt.healthy_episodes, opt.failure_episodes
+        result = probe_policy(saved, *episodes, opt.agent, opt.threshold, *steps, opt.window_repeats)
+    else:
+        result = probe_replay(saved, opt.failure_step, opt.threshold, *steps, opt.tile_windows, opt.window_repeats)
     print(json.dumps(result, indent=1))
-    if cli.out:
-        os.makedirs(os.path.dirname(cli.out) or ".", exist_ok=True)
-        with open(cli.out, "w") as f:
-            json.dump(result | {"file": os.path.basename(cli.path), "kind": cli.kind}, f, indent=1)
+    if opt.out:
+        os.makedirs(os.path.dirname(opt.out) or ".", exist_ok=True)
+        with open(opt.out, "w") as f:
+            json.dump(result | {"file": os.path.basename(opt.path), "kind": opt.kind}, f, indent=1)
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

@@ -4,7 +4,7 @@ For every trained team (a malfunction.pt of iqf_mqf_ca.py or maddpg.py: the stat
 fails) and every failure (mode x leg, and two legs at once), greedy test episodes with the failure, beside
 the same episodes healthy (the same episode seeds and action samples, so the two are paired):
 
-    python tools/severity.py runs/ant__mqf__4/malfunction.pt runs/ant__mqf__5/malfunction.pt \
+    python studies/severity.py runs/ant__mqf__4/malfunction.pt runs/ant__mqf__5/malfunction.pt \
         --episodes 200 --out-dir results/severity --workers 2     # a team per core
 
 A team file of tools/team.py (the malfunction.pt without its replay memory: a few MB, to commit) does as well.
@@ -39,8 +39,9 @@ import numpy as np
 import torch
 import tyro
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path[:0] = [str(ROOT), str(ROOT / "tools")]  # the repository's modules; tools/'s report helpers, cli
+import cli  # noqa: E402
 from report_stats import mean_ci, wilson  # noqa: E402
 
 import ant_env  # noqa: E402
@@ -240,7 +241,8 @@ def write(rows: list[dict], pool: list[dict], out: Path) -> None:
         cells += [f"{fmt(r['upside_down'], r['upside_down_half'])} ({r['upside_down_healthy']:.2f})"]
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", "Per team (t 95% CI over its episodes; upside down: Wilson 95%):", ""]
-    lines += ["| seed | failure | legs | distance healthy → failed (m) | lost | return lost | upside down (healthy) |"]
+    head = ["seed", "failure", "legs", "distance healthy → failed (m)", "lost", "return lost", "upside down (healthy)"]
+    lines += ["| " + " | ".join(head) + " |"]
     lines += ["|---|---|---|---|---|---|---|"]
     for r in rows:
         lo, hi = r["upside_down_ci"]
@@ -293,6 +295,8 @@ def figure(pool: list[dict], out: Path) -> None:
 
 def main(args: Args) -> None:
     torch.set_num_threads(1)  # one greedy action at a time: a second thread only waits (25x slower on a busy core)
+    if not args.checkpoints:
+        raise ValueError("name the trained teams to test: malfunction.pt files or team files (tools/team.py)")
     if args.episodes < 2 or args.workers < 1:
         raise ValueError("--episodes must be >= 2 and --workers >= 1")
     for mode in args.pair_modes:
@@ -322,8 +326,4 @@ def main(args: Args) -> None:
 
 
 if __name__ == "__main__":
-    try:
-        main(tyro.cli(Args))
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    cli.run(main, Args)

@@ -1,6 +1,6 @@
 """Choose the return detector's threshold offline, from the per-episode training team returns of runs.
 
-    python tools/return_calibration.py results/detection_return/calibration/*.txt --failure-episode 5000 \\
+    python studies/return_calibration.py results/detection_return/calibration/*.txt --failure-episode 5000 \\
         --out results/detection_return/calibration.md
 
 Each file holds one run's training team returns, one per line in episode order, from a run in which the
@@ -15,7 +15,7 @@ A run folder may stand in for a file: its TensorBoard `charts/episodic_return`, 
 episode (a resumed run's repeated episodes count once). That is the never-told series wherever the oracle
 changes nothing in training, as for MQF and IQF on the Ant (no graph switch, no exploration reset):
 
-    python tools/return_calibration.py results/ant_protocol_max/runs/ant__mqf__{1,2} --failure-episode 8000
+    python studies/return_calibration.py results/ant_protocol_max/runs/ant__mqf__{1,2} --failure-episode 8000
 
 --statistic drought replays another statistic instead, one the scripts do not have yet: a Bernoulli CUSUM of
 "the best episodes have stopped coming", each episode an event "its return is above the 90th percentile of
@@ -35,7 +35,9 @@ import sys
 import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
+sys.path[:0] = [ROOT, os.path.join(ROOT, "tools")]  # the repository's modules, and tools/cli.py
+import cli  # noqa: E402
+
 import detection  # noqa: E402
 
 
@@ -91,14 +93,20 @@ def calibrate(runs: dict[str, list[float]], failure: int, candidates: list[float
         stat = replay(returns)
         peak = max(stat[:failure])
         false = [first_crossing(stat, h, 0) for h in candidates]  # an alarm before the failure is a false one
-        rows.append([name, failure, round(peak, 2), stat.index(peak) + 1] + [f"false alarm at {f}" if f <= failure
-                    else first_crossing(stat, h, failure) for f, h in zip(false, candidates, strict=True)])  # fmt: skip
+        rows.append(
+            [name, failure, round(peak, 2), stat.index(peak) + 1]
+            + [
+                f"false alarm at {f}" if f <= failure else first_crossing(stat, h, failure)
+                for f, h in zip(false, candidates, strict=True)
+            ]
+        )
     worst = max(r[2] for r in rows)
     chosen = next((h for h in sorted(candidates) if h >= margin * worst), None)
     return rows, worst, chosen
 
 
 def main(argv=None) -> int:
+    """The command line (argv: sys.argv's); bad input raises ValueError or OSError."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument(
         "files", nargs="+", help="one run's training team returns per file (one per line) or run folder"
@@ -106,38 +114,38 @@ def main(argv=None) -> int:
     parser.add_argument("--failure-episode", type=int, default=5000, help="episodes before the failure")
     parser.add_argument("--candidates", type=float, nargs="+", default=[10, 15, 20, 30, 50])
     parser.add_argument("--margin", type=float, default=2.0, help="the chosen threshold is >= margin x peak")
-    parser.add_argument("--statistic", choices=("drop", "drought"), default="drop",
-                        help="drop: detection.ReturnDetector's (the scripts'); drought: the top-decile CUSUM above")  # fmt: skip
+    parser.add_argument(
+        "--statistic",
+        choices=("drop", "drought"),
+        default="drop",
+        help="drop: detection.ReturnDetector's (the scripts'); drought: the top-decile CUSUM above",
+    )
     parser.add_argument("--window", type=int, default=1000, help="drought: the episodes its percentile looks back on")
     parser.add_argument("--out", help="also write the table (markdown) here")
     args = parser.parse_args(argv)
-    try:
-        runs = {
-            f.rstrip("/") if os.path.isdir(f) else os.path.basename(f).removesuffix(".txt"): tensorboard_returns(f)
-            if os.path.isdir(f)
-            else [float(x) for x in open(f).read().split()]
-            for f in args.files
-        }
-    except (OSError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    runs = {
+        f.rstrip("/") if os.path.isdir(f) else os.path.basename(f).removesuffix(".txt"): tensorboard_returns(f)
+        if os.path.isdir(f)
+        else [float(x) for x in open(f).read().split()]
+        for f in args.files
+    }
     short = [n for n, r in runs.items() if len(r) <= args.failure_episode]
     if short or args.failure_episode < 1:
-        print(
-            f"error: runs without episodes after the failure episode {args.failure_episode}: {short}", file=sys.stderr
-        )
-        return 2
+        raise ValueError(f"runs without episodes after the failure episode {args.failure_episode}: {short}")
     if args.window < 10:
-        print("error: --window must be >= 10", file=sys.stderr)
-        return 2
+        raise ValueError("--window must be >= 10")
     replay = statistic if args.statistic == "drop" else lambda r: drought_statistic(r, args.window)
     rows, worst, chosen = calibrate(runs, args.failure_episode, args.candidates, args.margin, replay)
     head = ["run", "healthy episodes", "peak statistic", "at episode"]
     head += [f"h={h:g}: episodes after the failure to the alarm" for h in args.candidates]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     lines += ["| " + " | ".join("never" if v == math.inf else str(v) for v in r) + " |" for r in rows]
-    lines += ["", f"Largest healthy statistic {worst:.2f}; the smallest candidate >= {args.margin:g} x that: "
-              + ("none" if chosen is None else f"h = {chosen:g}") + "."]  # fmt: skip
+    lines += [
+        "",
+        f"Largest healthy statistic {worst:.2f}; the smallest candidate >= {args.margin:g} x that: "
+        + ("none" if chosen is None else f"h = {chosen:g}")
+        + ".",
+    ]
     print("\n".join(lines))
     if args.out:
         with open(args.out, "w") as f:
@@ -146,4 +154,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    cli.run(main)

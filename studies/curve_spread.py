@@ -1,6 +1,6 @@
 """Does one run's learning curve stay within the spread of reference seeds? (e.g. a speed option against fp32)
 
-    python tools/curve_spread.py results/ablations/bf16/runs/ant__mqf-bf16__1 \\
+    python studies/curve_spread.py results/ablations/bf16/runs/ant__mqf-bf16__1 \\
         --reference results/ant_protocol/runs/ant__mqf__1 results/ant_protocol/runs/ant__mqf__2 \\
         results/ant_protocol/runs/ant__mqf__3 --until 8000
 
@@ -25,7 +25,8 @@ import numpy as np
 import tyro
 from scipy import stats
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))  # tools/: report's helpers, cli
+import cli  # noqa: E402
 from report import read_jsonl, wilson  # noqa: E402
 
 
@@ -63,9 +64,18 @@ def spread(candidate: dict[int, float], references: list[dict[int, float]]) -> d
     n, m = len(episodes), len(references)
     inside = int(n - below.sum() - above.sum())
     p = float(stats.binomtest(inside, n, (m - 1) / (m + 1), alternative="less").pvalue)
-    return {"n": n, "inside": inside, "below": int(below.sum()), "above": int(above.sum()),
-            "expected_inside": (m - 1) / (m + 1), "p": p, "mean_rank": float(ranks.mean()),
-            "expected_rank": (m + 2) / 2, "first": episodes[0], "last": episodes[-1]}  # fmt: skip
+    return {
+        "n": n,
+        "inside": inside,
+        "below": int(below.sum()),
+        "above": int(above.sum()),
+        "expected_inside": (m - 1) / (m + 1),
+        "p": p,
+        "mean_rank": float(ranks.mean()),
+        "expected_rank": (m + 2) / 2,
+        "first": episodes[0],
+        "last": episodes[-1],
+    }
 
 
 def main(args: Args) -> dict:
@@ -80,16 +90,14 @@ def main(args: Args) -> dict:
                 continue
             s = out[kind, metric] = spread(cand, refs)
             lo, hi = wilson(s["inside"], s["n"])
-            print(f"{kind} {metric}, episodes {s['first']}-{s['last']}: inside the references' range "
-                  f"{s['inside']}/{s['n']} [{lo:.2f}, {hi:.2f}] (an exchangeable seed: {s['expected_inside']:.2f}, "
-                  f"one-sided binomial p = {s['p']:.2g}), below {s['below']}, above {s['above']}; mean rank "
-                  f"{s['mean_rank']:.2f} of {len(refs) + 1} (exchangeable: {s['expected_rank']:.2f})")  # fmt: skip
+            print(
+                f"{kind} {metric}, episodes {s['first']}-{s['last']}: inside the references' range "
+                f"{s['inside']}/{s['n']} [{lo:.2f}, {hi:.2f}] (an exchangeable seed: {s['expected_inside']:.2f}, "
+                f"one-sided binomial p = {s['p']:.2g}), below {s['below']}, above {s['above']}; mean rank "
+                f"{s['mean_rank']:.2f} of {len(refs) + 1} (exchangeable: {s['expected_rank']:.2f})"
+            )
     return out
 
 
 if __name__ == "__main__":
-    try:
-        main(tyro.cli(Args))
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    cli.run(main, Args)

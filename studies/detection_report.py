@@ -1,7 +1,8 @@
 """Detection quality from run folders trained with --detection: delay, the agent named, false alarms.
 
-    python tools/detection_report.py --runs-dir results/detection/runs --out-dir results/detection
-    python tools/detection_report.py --runs-dir results/detection/runs results/detection_return/runs --out-dir results/detection_overview
+    python studies/detection_report.py --runs-dir results/detection/runs --out-dir results/detection
+    python studies/detection_report.py --runs-dir results/detection/runs results/detection_return/runs \
+        --out-dir results/detection_overview
 
 For every run with a config.json whose "detection" is not "oracle": the scheduled failure (episode and env
 step: the "test" row written right before it), the alarm row ("kind": "alarm"), the delay in episodes and
@@ -20,8 +21,9 @@ import sys
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from tools.report import md_table, wilson  # noqa: E402
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "tools"))
+import cli  # noqa: E402
+from report import md_table, wilson  # noqa: E402
 
 
 def read_run(run_dir: str) -> dict | None:
@@ -58,12 +60,23 @@ def summarize(runs: list[dict]) -> list[dict]:
         qs = np.percentile(steps, [25, 50, 75]) if steps else [float("nan")] * 3
         healthy = sum(r["healthy_episodes"] for r in group)
         false = sum(r["false_alarm"] for r in group)
-        out.append({"mode": mode, "detection": det, "runs": len(group), "named_right": right,
-                    "named_right_ci": f"[{lo:.2f}, {hi:.2f}]", "missed": sum(r["named"] is None for r in group),
-                    "delay_episodes_median": q[1], "delay_episodes_iqr": f"{q[0]:.0f}-{q[2]:.0f}",
-                    "delay_steps_median": qs[1], "delay_steps_iqr": f"{qs[0]:.0f}-{qs[2]:.0f}",
-                    "false_alarms": false, "healthy_episodes": healthy,
-                    "false_alarms_per_1000": 1000 * false / max(healthy, 1)})  # fmt: skip
+        out.append(
+            {
+                "mode": mode,
+                "detection": det,
+                "runs": len(group),
+                "named_right": right,
+                "named_right_ci": f"[{lo:.2f}, {hi:.2f}]",
+                "missed": sum(r["named"] is None for r in group),
+                "delay_episodes_median": q[1],
+                "delay_episodes_iqr": f"{q[0]:.0f}-{q[2]:.0f}",
+                "delay_steps_median": qs[1],
+                "delay_steps_iqr": f"{qs[0]:.0f}-{qs[2]:.0f}",
+                "false_alarms": false,
+                "healthy_episodes": healthy,
+                "false_alarms_per_1000": 1000 * false / max(healthy, 1),
+            }
+        )
     return out
 
 
@@ -73,29 +86,32 @@ def table(rows: list[dict]) -> str:
     return md_table(keys, [[f"{v:.1f}" if isinstance(v := r.get(k), float) else v for k in keys] for r in rows])
 
 
-if __name__ == "__main__":
+def main() -> None:
+    """The command line: read the runs, write detection.md, detection.csv and fig_detection.png."""
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--runs-dir", nargs="+", default=["runs"], help="folders of run folders (several: pooled)")
     p.add_argument("--out-dir", required=True)
-    cli = p.parse_args()
-    missing = [d for d in cli.runs_dir if not os.path.isdir(d)]
+    opt = p.parse_args()
+    missing = [d for d in opt.runs_dir if not os.path.isdir(d)]
     if missing:
-        print(f"error: no run folder {', '.join(missing)}", file=sys.stderr)
-        sys.exit(2)
-    runs = [r for top in cli.runs_dir for d in sorted(os.listdir(top)) if os.path.exists(os.path.join(top, d, "config.json"))
-            and (r := read_run(os.path.join(top, d))) is not None]  # fmt: skip
+        raise ValueError(f"no run folder {', '.join(missing)}")
+    runs = [
+        r
+        for top in opt.runs_dir
+        for d in sorted(os.listdir(top))
+        if os.path.exists(os.path.join(top, d, "config.json")) and (r := read_run(os.path.join(top, d))) is not None
+    ]
     if not runs:
-        print(f"error: no finished run with --detection in {', '.join(cli.runs_dir)}", file=sys.stderr)
-        sys.exit(2)
+        raise ValueError(f"no finished run with --detection in {', '.join(opt.runs_dir)}")
     runs.sort(key=lambda r: (r["mode"], r["detection"], r["seed"]))
     summary = summarize(runs)
-    os.makedirs(cli.out_dir, exist_ok=True)
-    with open(os.path.join(cli.out_dir, "detection.csv"), "w", newline="") as f:
+    os.makedirs(opt.out_dir, exist_ok=True)
+    with open(os.path.join(opt.out_dir, "detection.csv"), "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(runs[0]) + ["delay_steps"], extrasaction="ignore")
         writer.writeheader()
         writer.writerows(runs)
     text = f"# Detection quality\n\nPer run:\n\n{table(runs)}\n\nPer malfunction mode:\n\n{table(summary)}\n"
-    with open(os.path.join(cli.out_dir, "detection.md"), "w") as f:
+    with open(os.path.join(opt.out_dir, "detection.md"), "w") as f:
         f.write(text)
     print(text)
     import matplotlib
@@ -106,11 +122,19 @@ if __name__ == "__main__":
     fig, ax = plt.subplots(figsize=(6, 3.2))
     for k, (mode, det) in enumerate(sorted({(r["mode"], r["detection"]) for r in runs})):
         group = [r for r in runs if (r["mode"], r["detection"]) == (mode, det) and r["alarm_episode"] is not None]
-        ax.scatter([r["seed"] + 0.2 * k for r in group], [r["alarm_episode"] - r["failure_episode"] for r in group],
-                   label=f"{mode} ({det})", s=18)  # fmt: skip
+        ax.scatter(
+            [r["seed"] + 0.2 * k for r in group],
+            [r["alarm_episode"] - r["failure_episode"] for r in group],
+            label=f"{mode} ({det})",
+            s=18,
+        )
     ax.axhline(0, color="k", lw=0.8)
     ax.set_xlabel("seed")
     ax.set_ylabel("alarm episode - failure episode")
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(os.path.join(cli.out_dir, "fig_detection.png"), dpi=120)
+    fig.savefig(os.path.join(opt.out_dir, "fig_detection.png"), dpi=120)
+
+
+if __name__ == "__main__":
+    cli.run(main)
