@@ -87,7 +87,8 @@ def flag(name: str) -> str:
 def common_rules(args, agents, counts=()) -> list:
     """The rules of the options every script has (and of the integer options ``counts``, each >= 1)."""
     counts = ("total_episodes", "eval_every", "log_every", "hidden_size", "batch_size", "buffer_size", *counts)
-    rules = [(getattr(args, k) >= 1, f"{flag(k)} must be >= 1") for k in counts]
+    rules = [(0 <= args.seed < 2**32, "--seed must lie in [0, 2**32 - 1] (numpy's seeds)")]
+    rules += [(getattr(args, k) >= 1, f"{flag(k)} must be >= 1") for k in counts]
     rules += positive(args, ("learning_rate", "huber_delta", "detection_threshold", "return_threshold"))
     rules += [
         (0 < args.malfunction_episode < args.total_episodes, "--malfunction-episode must lie in (0, --total-episodes)"),

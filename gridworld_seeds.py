@@ -143,6 +143,7 @@ if __name__ == "__main__":
     torch.set_flush_denormal(True)
     with experiment.one_line_errors():
         experiment.check([(len(set(cli.seeds)) == len(cli.seeds) > 0, "--seeds must name distinct seeds")])
+        experiment.check([(all(0 <= k < 2**32 for k in cli.seeds), "--seeds must lie in [0, 2**32 - 1]")])
         experiment.check(
             [(not cli.track, "--track: W&B holds one run per process; track seeds with the one-seed script")]
         )
