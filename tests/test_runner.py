@@ -367,7 +367,7 @@ def test_a_bare_script_name_resolves_in_the_repository(tmp_path):
 
 
 def test_ray_backend_on_a_local_ray(fake):
-    ray = pytest.importorskip("ray")
+    ray = __import__("ray") if os.environ.get("CI") else pytest.importorskip("ray")  # CI installs it: no skip
     ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
     try:
         assert runner.main(args_for(fake, seeds=[1, 2], backend="ray"), ["--total-episodes", "3"]) == 0

@@ -29,6 +29,7 @@ import itertools
 import re
 import shlex
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -267,29 +268,48 @@ def batch_jobs(jobs: list[Job], seeds: list[int], batched: Path) -> list[Job]:
 _LOCK, _LIVE, _STOP = threading.Lock(), set(), threading.Event()  # the runs this process started
 
 
-def run_one(cmd: list[str], cwd: str, log_path: str, wait_for: str | None = None) -> int:
-    """Run one command in cwd, appending its stdout and stderr to log_path; returns the exit code. With
-    wait_for (ray), the command starts once that file exists in cwd."""
-    while wait_for and not (Path(cwd) / wait_for).exists() and not _STOP.wait(10):
-        pass
+def start_run(cmd: list[str], cwd: str, log_path: str, where: str = "") -> subprocess.Popen | None:
+    """Start one command in cwd, its stdout and stderr appended to log_path; None: its run is complete. Whether
+    to --resume is decided now, as the slurm backend's tasks do: a task Ray retries after losing its node goes on
+    from the run's checkpoint, and one whose run has completed meanwhile writes nothing. (No module globals
+    here: Ray ships this function by value when the runner is the main script.)"""
+    if "--run-name" in cmd:  # one run (a gridworld_seeds.py job has --resume always and decides seed by seed)
+        run_dir = Path(cwd) / "runs" / cmd[cmd.index("--run-name") + 1]
+        if (run_dir / "summary.json").exists():
+            return None
+        if (run_dir / "checkpoint.pt").exists() and "--resume" not in cmd:
+            cmd = [*cmd, "--resume"]
     Path(log_path).parent.mkdir(parents=True, exist_ok=True)
     with open(log_path, "a") as log:
-        log.write(f"# runner {time.strftime('%Y-%m-%d %H:%M:%S')}: {shlex.join(cmd)}\n")
+        log.write(f"# runner {time.strftime('%Y-%m-%d %H:%M:%S')}{where}: {shlex.join(cmd)}\n")
         log.flush()
-        with _LOCK:
-            if _STOP.is_set():
-                return INTERRUPTED
-            proc = subprocess.Popen(cmd, cwd=cwd, stdout=log, stderr=subprocess.STDOUT)
+        return subprocess.Popen(cmd, cwd=cwd, stdout=log, stderr=subprocess.STDOUT)  # the child keeps the file
+
+
+def wait_run(proc: subprocess.Popen | None) -> int:
+    if proc is None:
+        return 0
+    try:
+        return proc.wait()
+    except BaseException:  # Ctrl-C, or ray.cancel() interrupting the task: take its run down with it
+        proc.terminate()
+        proc.wait()
+        raise
+
+
+def run_one(cmd: list[str], cwd: str, log_path: str) -> int:
+    """The local backend's run: start_run unless the runner is stopping; its exit code."""
+    with _LOCK:
+        if _STOP.is_set():
+            return INTERRUPTED
+        proc = start_run(cmd, cwd, log_path)
+        if proc is not None:
             _LIVE.add(proc)
-        try:
-            return proc.wait()
-        except BaseException:  # ray.cancel() interrupts the task: take its run down with it
-            proc.terminate()
-            proc.wait()
-            raise
-        finally:
-            with _LOCK:
-                _LIVE.discard(proc)
+    try:
+        return wait_run(proc)
+    finally:
+        with _LOCK:
+            _LIVE.discard(proc)
 
 
 def stop_all() -> None:
@@ -342,92 +362,68 @@ def dispatch_local(todo: list[Job], args: Args) -> dict[str, int]:
         pool.shutdown(wait=True)
 
 
+def run_on_ray_node(cmd: list[str], cwd: str, log_path: str, wait_for: str | None) -> int:
+    """The Ray task: once wait_for exists (a branch's malfunction.pt), start_run, naming the node it runs on in
+    the log's header (a retried task's header names its new node)."""
+    import ray
+
+    while wait_for and not (Path(cwd) / wait_for).exists():
+        time.sleep(10)
+    node = ray.get_runtime_context().get_node_id()[:12]
+    return wait_run(start_run(cmd, cwd, log_path, f" on Ray node {node}"))
+
+
+def reachable(address: str) -> None:
+    """A host:port address must accept a connection within 5 s (ray.init would wait minutes, then fail)."""
+    host, sep, port = address.rpartition(":")
+    if not sep or not port.isdigit() or "://" in address:
+        return  # "auto", or a ray:// client address: ray.init's own error is quick
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=5).close()
+    except OSError as e:
+        raise ValueError(f"cannot reach the Ray cluster at --ray-address {address} ({e.strerror or e})") from None
+
+
 def dispatch_ray(todo: list[Job], args: Args) -> dict[str, int]:
+    """One Ray task per job. A task whose node is lost is retried by Ray on another node (up to 3 times), and the
+    retry resumes the run from its checkpoint; a task Ray gives up on is reported failed: rerun the command."""
     try:
         import ray
     except ImportError:
         raise ValueError("--backend ray needs the optional extra: pip install -r requirements-ray.txt") from None
     started = not ray.is_initialized()
     if started:  # a caller that already ran ray.init() keeps its own instance
-        ray.init(
-            address=args.ray_address,
-            num_cpus=None if args.ray_address else args.workers,
-            include_dashboard=False,
-        )
+        if args.ray_address:
+            reachable(args.ray_address)
+        try:
+            cpus = None if args.ray_address else args.workers
+            ray.init(address=args.ray_address, num_cpus=cpus, include_dashboard=False, log_to_driver=False)
+        except (ConnectionError, RuntimeError) as e:
+            raise ValueError(f"cannot connect to the Ray cluster at --ray-address {args.ray_address}: {e}") from None
     try:
-        task = ray.remote(num_cpus=args.ray_cpus_per_run)(run_one)
+        task = ray.remote(num_cpus=args.ray_cpus_per_run, max_retries=3)(run_on_ray_node)
         cwd = str(Path(args.workdir).resolve())
         refs = {task.remote(j.cmd, cwd, str(Path(cwd) / j.log), j.wait_for): j for j in todo}
         results, pending = {}, list(refs)
         try:
             while pending:
                 done, pending = ray.wait(pending, num_returns=1)
-                results[refs[done[0]].name] = report_done(refs[done[0]], ray.get(done[0]), args)
+                job = refs[done[0]]
+                try:
+                    rc = ray.get(done[0])
+                except ray.exceptions.RayError as e:  # lost more often than Ray retries: the run resumes next time
+                    print(f"FAILED: {job.name}  [Ray lost it: {type(e).__name__}; run the same command again]")
+                    results[job.name] = 1
+                    continue
+                results[job.name] = report_done(job, rc, args)
         except KeyboardInterrupt:
             for ref in pending:
-                ray.cancel(ref)  # raises KeyboardInterrupt inside the task, whose run_one stops its run
+                ray.cancel(ref)  # raises KeyboardInterrupt inside the task, whose wait_run stops its run
             raise
         return results
     finally:
         if started:
             ray.shutdown()
-
-
-def write_slurm(todo: list[Job], args: Args) -> Path:
-    """Write <slurm_dir>/commands-<time>.txt (line i = array index i) and array-<time>.sbatch.
-
-    Each write gets new names, so an array still queued keeps the commands it was submitted with.
-    """
-    workdir = Path(args.workdir).resolve()
-    out = workdir / args.slurm_dir
-    (out / "logs").mkdir(parents=True, exist_ok=True)
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    while (out / f"commands-{stamp}.txt").exists():
-        stamp += "x"
-    commands = out / f"commands-{stamp}.txt"
-    lines = []
-    for j in todo:
-        # Every value is quoted; whether to --resume is decided when the task starts, so a requeued
-        # (preempted) task continues from its checkpoint. A branch waits for its malfunction.pt.
-        run_dir = shlex.quote(f"runs/{j.name}")
-        if j.batch:  # gridworld_seeds.py --resume decides seed by seed
-            line = f"mkdir -p runs && {shlex.join(j.cmd)}"
-        else:
-            cmd = shlex.join([c for c in j.cmd if c != "--resume"])
-            line = f"mkdir -p {run_dir} && {cmd} $([ -f {run_dir}/checkpoint.pt ] && echo --resume)"
-        line += f" >> {shlex.quote(j.log)} 2>&1"
-        wait = f"until [ -f {shlex.quote(j.wait_for)} ]; do sleep 60; done && " if j.wait_for else ""
-        lines.append(wait + line)
-    commands.write_text("\n".join(lines) + "\n")
-    limit = f"%{args.slurm_max_parallel}" if args.slurm_max_parallel > 0 else ""
-    directives = [
-        f"--job-name=ca-{args.name_prefix or args.protocol or Path(args.script).stem}",
-        f"--array=1-{len(todo)}{limit}",
-        f"--cpus-per-task={args.slurm_cpus_per_task}",
-        f"--mem={args.slurm_mem}",
-        f"--time={args.slurm_time}",
-        f"--output={out}/logs/%A_%a.out",
-        # SIGTERM 5 min before the time limit (the scripts stop cleanly), then requeue: the task reruns
-        # its line, which resumes from the run's checkpoint.
-        "--signal=TERM@300",
-        "--requeue",
-        "--open-mode=append",
-    ] + ([f"--partition={args.slurm_partition}"] if args.slurm_partition else [])
-    directives = [shlex.quote(d) for d in directives]
-    script = "\n".join(
-        ["#!/bin/bash"]
-        + [f"#SBATCH {d}" for d in directives]
-        + [
-            f"# One training run per array index: line $SLURM_ARRAY_TASK_ID of {commands.name}.",
-            "# After an interruption, run the same tools/runner.py command again: it writes a new array",
-            "# of only the unfinished runs, with --resume for those that have a checkpoint.",
-            "set -euo pipefail",
-            f"cd {shlex.quote(str(workdir))}",
-            f'eval "$(sed -n "${{SLURM_ARRAY_TASK_ID}}p" {shlex.quote(str(commands))})"',
-        ]
-    )
-    (out / f"array-{stamp}.sbatch").write_text(script + "\n")
-    return out / f"array-{stamp}.sbatch"
 
 
 def report_done(job: Job, rc: int, args: Args) -> int:
@@ -464,6 +460,9 @@ def main(args: Args, extra: list[str]) -> int:
     if not todo:
         return 0
     if args.backend == "slurm":
+        sys.path.insert(0, str(Path(__file__).resolve().parent))  # tools/, also when imported as tools.runner
+        from runner_slurm import write_slurm
+
         path = write_slurm(todo, args)
         print(f"wrote {path} and its commands file ({len(todo)} runs); submit with: sbatch {path}")
         return 0
