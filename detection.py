@@ -1,12 +1,11 @@
 """Detecting a malfunction from what the team observes, instead of being told (the paper's oracle).
 
-The paper assumes "a detection mechanism is in place, capable of determining the malfunction's timing
-(possibly by monitoring the team's collective reward) and identifying the specific agent ... by analyzing
-the agents' previous movements". This module is that mechanism for the grid-world (ant_detection.py holds the
-Ant's detector of a failed leg), and the monitor every script asks; the scripts feed it what they see and, at
-its alarm, do what the oracle does at the malfunction (switch the relational graph to the
-named agent, reset epsilon). It lives beside relational.py rather than in it: relational.py holds pure
-functions of graphs, a detector is state that accumulates over a run (and is checkpointed with it).
+The paper assumes "a detection mechanism is in place, capable of determining the malfunction's timing (possibly by
+monitoring the team's collective reward) and identifying the specific agent ... by analyzing the agents' previous
+movements". This module is that mechanism for the grid-world (ant_detection.py: the Ant's), and the monitor every
+script asks: the scripts feed it what they see and, at its alarm, do what the oracle does at the malfunction
+(switch the relational graph to the named agent, reset epsilon). A detector is state that accumulates over a run
+(a checkpoint holds it), so it lives beside relational.py's pure functions of graphs, not among them.
 
 Two signals:
 
@@ -15,8 +14,8 @@ Two signals:
   push into it), or an agent already named as failed is within two cells of it (its chosen action says
   nothing about where it really goes); such a step is *explained* and not counted. An unexplained failure
   (the agent stays, or ends elsewhere) is evidence of a malfunction, of any of the grid-world's modes: an
-  immobile agent stays, a reversed one goes the other way, a random one mostly does something else. Per agent,
-  a Bernoulli CUSUM (Page, 1954) accumulates the log-likelihood ratio of "fails with probability p1" against "with p0":
+  immobile agent stays, a reversed one goes the other way, a random one mostly does something else. Per agent, a
+  Bernoulli CUSUM (Page, 1954) accumulates the log-likelihood ratio of "fails with probability p1" against "p0":
       S_i <- max(0, S_i + log(p1 / p0))            after an unexplained failure,
       S_i <- max(0, S_i + log((1 - p1) / (1 - p0))) after a move that did what it should,
   and the alarm names the agent whose S_i first exceeds the threshold h.
@@ -99,15 +98,8 @@ class MoveDetector:
         return {"unexplained_failures": failures, "clean_moves": dict(zip(agents, self.attempts, strict=True))}
 
     def state_dict(self) -> dict:
-        return {
-            "stat": list(self.stat),
-            "attempts": list(self.attempts),
-            "failures": list(self.failures),
-            "steps": self.steps,
-            "crossed_at": self.crossed_at,
-            "crossed_by": self.crossed_by,
-            "ignored": list(self.ignored),
-        }
+        lists = {k: list(getattr(self, k)) for k in ("stat", "attempts", "failures", "ignored")}
+        return lists | {"steps": self.steps, "crossed_at": self.crossed_at, "crossed_by": self.crossed_by}
 
     def load_state_dict(self, state: dict) -> None:
         self.stat, self.attempts, self.failures = list(state["stat"]), list(state["attempts"]), list(state["failures"])

@@ -1,9 +1,8 @@
 """Environments for the Collaborative Adaptation experiments.
 
-The multi-agent grid-world of the paper's discrete experiment, a PettingZoo ``ParallelEnv`` in pure
-Python/numpy, and what both worlds share (``failed_agents``, ``malfunction_schedule``, ``episode_seed``). The
-multi-agent MuJoCo Ant is ant_env.py's; its names (``envs.make_ant``, ``envs.ant_team_v0``, ...) are reachable
-from here too, and importing this module imports neither mujoco nor gymnasium_robotics.
+The grid-world of the paper's discrete experiment, a PettingZoo ``ParallelEnv`` in pure Python/numpy, and what
+both worlds share (``failed_agents``, ``malfunction_schedule``, ``episode_seed``). The MuJoCo Ant is ant_env.py's;
+its names (``envs.make_ant``, ...) are reachable from here too, imported (with mujoco) only when asked for.
 
 Grid-world rules (docs/environments.md, "The grid-world", has the full text and a picture):
 
@@ -33,7 +32,6 @@ from __future__ import annotations
 
 import importlib
 import math
-import os
 import types
 from collections.abc import Sequence
 
@@ -320,53 +318,19 @@ class GridWorld(ParallelEnv):
 
     # ----- rendering -----
     def render(self):
-        if self.render_mode == "human":  # the text grid, printed
-            print(self._render_ansi(), flush=True)
+        """PettingZoo's render: "ansi" the text grid ("human" prints it), "rgb_array" a small picture; drawn by
+        gridworld_render.py, which is imported only when a picture is asked for (training never draws)."""
+        if self.render_mode is None:
             return None
-        if self.render_mode == "ansi":
-            return self._render_ansi()
+        import gridworld_render
+
         if self.render_mode == "rgb_array":
-            return self._render_rgb()
-        return None
-
-    def _render_ansi(self) -> str:
-        """Text grid: '.' empty, '*' resource, 'x' consumed resource, agent letters (capital = malfunctioning)."""
-        grid = [["."] * self.n_cols for _ in range(self.n_rows)]
-        for k, (r, c) in enumerate(self.resource_cells):
-            grid[r][c] = "x" if self._consumed[k] else "*"
-        for i, cell in enumerate(self._pos):
-            r, c = divmod(cell, self.n_cols)
-            grid[r][c] = self._letters[i].upper() if i in self._failed else self._letters[i]
-        header = f"step {self._t}/{self.max_steps}, resources left {self._left}"
-        if self._failed:
-            header += f", malfunctioning: {', '.join(self.failed)}"
-        return "\n".join([header] + [" ".join(row) for row in grid])
-
-    def _render_rgb(self, cell: int = 32) -> np.ndarray:
-        """A small picture: coloured agent squares, gold diamonds (resources; grey outline once consumed),
-        and a black cross on the malfunctioning agent."""
-        img = np.full((self.n_rows * cell + 1, self.n_cols * cell + 1, 3), 245, dtype=np.uint8)
-        img[::cell, :] = 200
-        img[:, ::cell] = 200
-        yy, xx = np.mgrid[0:cell, 0:cell]
-        dist = np.abs(yy - cell / 2) + np.abs(xx - cell / 2)
-        full, ring = dist <= 0.36 * cell, (dist <= 0.36 * cell) & (dist >= 0.28 * cell)
-        inset = cell // 5
-        cross = (np.abs(yy - xx) <= 1) | (np.abs(yy + xx - (cell - 1)) <= 1)
-        cross &= (yy >= inset) & (yy < cell - inset) & (xx >= inset) & (xx < cell - inset)
-        for k, (r, c) in enumerate(self.resource_cells):
-            patch = img[r * cell + 1 : (r + 1) * cell, c * cell + 1 : (c + 1) * cell]
-            if self._consumed[k]:
-                patch[ring[1:, 1:]] = (160, 160, 160)
-            else:
-                patch[full[1:, 1:]] = (230, 180, 20)
-        for i, pos in enumerate(self._pos):
-            r, c = divmod(pos, self.n_cols)
-            patch = img[r * cell : (r + 1) * cell, c * cell : (c + 1) * cell]
-            patch[inset : cell - inset, inset : cell - inset] = AGENT_COLOURS[self.possible_agents[i]]
-            if i in self._failed:
-                patch[cross] = 0
-        return img
+            return gridworld_render.rgb(self)
+        text = gridworld_render.ansi(self)
+        if self.render_mode == "human":
+            print(text, flush=True)
+            return None
+        return text
 
 
 def make_gridworld(**kwargs) -> GridWorld:
@@ -460,29 +424,6 @@ def grid_row(loop, agents, returns, length, consumed, epsilon) -> dict:
     row |= dict(train_team_return=sum(train.values()), train_returns=train, team_return_std=0.0, n_episodes=1)
     consumed = dict(zip(agents, consumed.tolist(), strict=True))
     return row | dict(episode_length=length, consumed=consumed, epsilon=epsilon)
-
-
-def save_animation(frames: list[np.ndarray], path: str, fps: int = 4) -> None:
-    """Write RGB frames to ``path`` as a .gif (imageio/pillow) or .mp4 (imageio-ffmpeg)."""
-    import imageio.v2 as imageio  # lazy: only needed when videos are captured
-
-    if len(frames) == 0:
-        raise ValueError("save_animation: no frames to write")
-    if fps <= 0:
-        raise ValueError(f"save_animation: fps must be positive, got {fps}")
-    ext = os.path.splitext(path)[1].lower()
-    if ext not in (".gif", ".mp4"):
-        raise ValueError(f"save_animation: unsupported file type {ext!r} for {path!r} (use .gif or .mp4)")
-    frames = [np.asarray(f, dtype=np.uint8) for f in frames]
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    if ext == ".gif":
-        imageio.mimsave(path, frames, duration=1000.0 / fps, loop=0)
-    else:
-        # H.264 wants sides divisible by 16; pad with edge pixels instead of letting ffmpeg rescale.
-        h, w = frames[0].shape[:2]
-        pad = ((0, -h % 16), (0, -w % 16), (0, 0))
-        frames = [np.pad(f, pad, mode="edge") for f in frames]
-        imageio.mimsave(path, frames, fps=fps, macro_block_size=1)
 
 
 def episode_seed(seed: int, stream: int, index: int) -> int:

@@ -230,12 +230,10 @@ class Run:
         self.eval_rows = self.kept_rows() if self.saved else []
 
     def length(self) -> int:
-        """The episodes the run in this folder is to have: its summary.json's (a finished run, which may have been
-        extended since its checkpoint), else its checkpoint's."""
-        summary = os.path.join(self.dir, "summary.json")
-        if os.path.exists(summary):
-            with open(summary) as f:
-                return max(json.load(f)["total_episodes"], self.saved["args"]["total_episodes"])
+        """The run's episodes: its checkpoint's, or its summary.json's (a finished run may have been extended
+        since the checkpoint it kept)."""
+        with contextlib.suppress(OSError), open(os.path.join(self.dir, "summary.json")) as f:
+            return max(json.load(f)["total_episodes"], self.saved["args"]["total_episodes"])
         return self.saved["args"]["total_episodes"]
 
     def kept_rows(self) -> list[str]:
@@ -352,10 +350,8 @@ class Run:
         eta = (self.args.total_episodes - loop.episode) / max(rate, 1e-9)
         self.writer.add_scalar("charts/SPS", int(sps), loop.global_step)
         episodes = f"episode {loop.episode}/{self.args.total_episodes}"
-        print(
-            f"{self.name}: {episodes} | {rate:.2f} episodes/s | {sps:.0f} steps/s | {text} | ETA {eta / 60:.1f} min",
-            flush=True,
-        )
+        speed = f"{rate:.2f} episodes/s | {sps:.0f} steps/s"
+        print(f"{self.name}: {episodes} | {speed} | {text} | ETA {eta / 60:.1f} min", flush=True)
 
     def save(self, name: str, loop, rng: np.random.Generator, extra=None, **state) -> None:
         """Everything a resumed run needs: options, loop state, RNGs, every object's state (and extra)."""
@@ -370,7 +366,7 @@ class Run:
         content["loop"] = dataclasses.asdict(dataclasses.replace(loop, wall_time_s=self.wall_time(loop)))
         save_file(os.path.join(self.dir, name), self.script, self.format, content | (extra or {}))
 
-    def checkpoint(self, loop, rng: np.random.Generator, extra=None, stop=None, **state) -> None:
+    def checkpoint(self, loop, rng: np.random.Generator, stop=None, **state) -> None:
         """At an episode's end: checkpoint.pt every --checkpoint-every episodes and after SIGTERM or Ctrl-C,
         which then exit with 130 (rerun with --resume to continue). stop: whether to stop, decided by the
         caller, who then exits itself (gridworld_seeds.py reads STOP once per round, so every seed saves)."""
@@ -378,7 +374,7 @@ class Run:
         stopping = asked and loop.episode < args.total_episodes
         due = args.checkpoint_every and loop.episode % args.checkpoint_every == 0 and loop.episode < args.total_episodes
         if stopping or due:
-            self.save("checkpoint.pt", loop, rng, extra, **state)
+            self.save("checkpoint.pt", loop, rng, **state)
         if stopping:
             print(f"stopped at episode {loop.episode}; checkpoint written; continue: --resume --run-name {self.name}")
         if stopping and stop is None:
@@ -388,12 +384,8 @@ class Run:
         """model.pt (with --save-model), summary.json (the run is complete), and the checkpoint removed."""
         if self.args.save_model:  # the greedy policy and what tools/replay.py needs to play it
             model |= {"method": method, "episode": loop.episode, "malfunction": loop.phase != "before"}
-            save_file(
-                os.path.join(self.dir, "model.pt"),
-                self.script,
-                self.format,
-                {"args": dataclasses.asdict(self.args)} | model,
-            )
+            model = {"args": dataclasses.asdict(self.args)} | model
+            save_file(os.path.join(self.dir, "model.pt"), self.script, self.format, model)
         summary = dict(method=method, env_id=env_id, seed=self.args.seed, **loop.tests)
         summary |= {"total_episodes": self.args.total_episodes, "malfunction_episode": self.args.malfunction_episode}
         summary |= {"wall_time_s": self.wall_time(loop), "global_step": loop.global_step, "n_updates": loop.n_updates}

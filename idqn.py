@@ -213,9 +213,8 @@ if __name__ == "__main__":
     eval_env.set_malfunction(loop.failed, args.malfunction_mode)
     last_row = {}
     while loop.episode < args.total_episodes:
-        epsilon = linear_schedule(
-            args.start_e, args.end_e, args.exploration_episodes, loop.episode - loop.epsilon_origin
-        )
+        since = loop.episode - loop.epsilon_origin  # the episodes since epsilon's decay (re)started
+        epsilon = linear_schedule(args.start_e, args.end_e, args.exploration_episodes, since)
         obs = env.reset_array(seed=envs.episode_seed(args.seed, 0, loop.episode))  # random-mode draws resume exactly
         episode_returns = np.zeros(n_agents)
         while True:
@@ -262,11 +261,9 @@ if __name__ == "__main__":
         if loop.episode in (*[e for e, _ in schedule], args.total_episodes):
             kinds.append("test")
         if kinds:
-            returns, length, consumed = envs.greedy_episode(
-                eval_env,
-                lambda o: greedy_actions(q_network, o, device),
-                seed=envs.episode_seed(args.seed, 1, loop.episode),
-            )
+            policy = lambda o: greedy_actions(q_network, o, device)  # noqa: E731
+            seed = envs.episode_seed(args.seed, 1, loop.episode)  # a random-mode malfunction's draws
+            returns, length, consumed = envs.greedy_episode(eval_env, policy, seed=seed)
             row = envs.grid_row(loop, agents, returns, length, consumed, epsilon)
             run.log_greedy(loop, [{"kind": kind} | row for kind in kinds])
             scalars = {"charts/episodic_return": row["train_team_return"], "charts/epsilon": epsilon}

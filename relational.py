@@ -71,12 +71,8 @@ class RelationalGraph:
 
     def describe(self) -> str:
         """The graph in the custom syntax (nonzero edges), e.g. for logs and config.json."""
-        return ",".join(
-            f"{a}>{b}:{self.weights[i, j]:g}"
-            for i, a in enumerate(self.agents)
-            for j, b in enumerate(self.agents)
-            if self.weights[i, j] > 0
-        )
+        edges = [(i, j) for i in range(len(self.agents)) for j in range(len(self.agents)) if self.weights[i, j] > 0]
+        return ",".join(f"{self.agents[i]}>{self.agents[j]}:{self.weights[i, j]:g}" for i, j in edges)
 
     def __eq__(self, other):
         if not isinstance(other, RelationalGraph):

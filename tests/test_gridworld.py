@@ -1,12 +1,17 @@
 """Behaviour of the grid-world: the PettingZoo contract, the rules (moves, pushes, rewards), malfunction,
 the fast path, layouts and rendering. Expected rewards are worked out by hand in each test's docstring."""
 
+import os
+import sys
+
 import imageio.v2 as imageio
 import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
-from envs import AGENT_COLOURS, AGENTS, DOWN, IDLE, LEFT, RIGHT, UP, GridWorld, make_gridworld, save_animation
+from envs import AGENT_COLOURS, AGENTS, DOWN, IDLE, LEFT, RIGHT, UP, GridWorld, make_gridworld
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def positions(env):
@@ -332,6 +337,9 @@ def test_render_rgb_array(tmp_path):
     env.step({"blue": DOWN, "green": IDLE})  # and leaves it: the consumed marker is a grey outline, centre empty
     last = env.render()
     assert tuple(last[16, 48]) == (245, 245, 245) and (last[0:32, 32:64] == 160).all(axis=-1).any()
+
+    sys.path.insert(0, os.path.join(ROOT, "tools"))
+    from replay import save_animation  # tools/replay.py writes the videos
 
     save_animation([first, last], str(tmp_path / "a.gif"), fps=2)
     assert len(imageio.mimread(str(tmp_path / "a.gif"))) == 2

@@ -25,7 +25,7 @@ def draw(layout: str, out: str) -> None:
 
     env = envs.GridWorld(layout=layout, render_mode="rgb_array")
     env.reset(seed=0)
-    cell = 32  # GridWorld._render_rgb's cell size in pixels
+    cell = 32  # gridworld_render.rgb's cell size in pixels
     fig, ax = plt.subplots(figsize=(env.n_cols * 0.9, env.n_rows * 0.9), dpi=100)
     ax.imshow(env.render())
     for name, (r, c) in zip(env.possible_agents, (divmod(p, env.n_cols) for p in env._pos), strict=True):

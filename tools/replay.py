@@ -15,6 +15,7 @@ import importlib
 import os
 import sys
 
+import numpy as np
 import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -26,6 +27,29 @@ import envs  # noqa: E402
 
 SCRIPTS = ("idqn.py", "vdn_ca.py", "iqf_mqf_ca.py", "maddpg.py")
 NETS = {"idqn": "q_network", "vdn_ca": "q_network", "iqf_mqf_ca": "qf", "maddpg": "actor"}  # the network played
+
+
+def save_animation(frames: list[np.ndarray], path: str, fps: int = 4) -> None:
+    """Write RGB frames (either env's renders) to ``path`` as a .gif (imageio/pillow) or .mp4 (imageio-ffmpeg)."""
+    import imageio.v2 as imageio  # lazy: only needed when videos are captured
+
+    if len(frames) == 0:
+        raise ValueError("save_animation: no frames to write")
+    if fps <= 0:
+        raise ValueError(f"save_animation: fps must be positive, got {fps}")
+    ext = os.path.splitext(path)[1].lower()
+    if ext not in (".gif", ".mp4"):
+        raise ValueError(f"save_animation: unsupported file type {ext!r} for {path!r} (use .gif or .mp4)")
+    frames = [np.asarray(f, dtype=np.uint8) for f in frames]
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    if ext == ".gif":
+        imageio.mimsave(path, frames, duration=1000.0 / fps, loop=0)
+    else:
+        # H.264 wants sides divisible by 16; pad with edge pixels instead of letting ffmpeg rescale.
+        h, w = frames[0].shape[:2]
+        pad = ((0, -h % 16), (0, -w % 16), (0, 0))
+        frames = [np.pad(f, pad, mode="edge") for f in frames]
+        imageio.mimsave(path, frames, fps=fps, macro_block_size=1)
 
 
 def load(path: str):
@@ -159,7 +183,7 @@ def play(opt: argparse.Namespace, module, saved: dict) -> None:
         )
     if opt.out:
         fps = 2 if module.__name__ in ("idqn", "vdn_ca") else 20  # the Ant: 0.05 s a step
-        envs.save_animation(frames, opt.out, fps=fps)
+        save_animation(frames, opt.out, fps=fps)
         print(f"wrote {opt.out}")
 
 

@@ -10,7 +10,8 @@
 
 Everything after "--" is passed to every training command (the scripts' own options, e.g.
 "-- --total-episodes 2000"), with "{seed}" replaced by the run's seed (e.g. "-- --branch-from
-runs/ant__mqf__{seed}/malfunction.pt": each seed branches from its own team); the runner's options come before it. In the ant protocol CA-MQF branches from MQF's
+runs/ant__mqf__{seed}/malfunction.pt": each seed branches from its own team); the runner's options come before
+it. In the ant protocol CA-MQF branches from MQF's
 runs/ant__mqf__<seed>/malfunction.pt (the two are identical until the graph switches) and starts once
 that file exists. Each run gets a deterministic --run-name
 (<prefix>__<label>__<seed>, e.g. gridworld__ca-vdn__3) and its stdout+stderr go to
@@ -447,10 +448,8 @@ def main(args: Args, extra: list[str]) -> int:
         flush=True,
     )
     if args.protocol == "ant" and not extra:
-        print(
-            "note: the ant protocol at the scripts' default budget is days of CPU per run; pass a reduced budget after --",
-            file=sys.stderr,
-        )
+        note = "the ant protocol at the scripts' default budget is days of CPU per run; pass a reduced budget after --"
+        print(f"note: {note}", file=sys.stderr)
     if args.dry_run:
         for j in jobs:
             print(f"# {j.name}: complete, skipped" if j.state == "complete" else shlex.join(j.cmd))
@@ -483,14 +482,15 @@ def interrupt(signum, frame):
 
 
 if __name__ == "__main__":
+    import cli  # tools/cli.py, beside this file
+
     own, extra = split_argv(sys.argv[1:])
     args = tyro.cli(Args, args=own)
+    if not Path(args.scripts_dir).is_dir():  # else the checkout's (or the working folder's) scripts would run
+        cli.fail(f"--scripts-dir {args.scripts_dir} is not a folder")
     signal.signal(signal.SIGTERM, interrupt)  # `kill` stops the runs too, not only Ctrl-C
     try:
-        sys.exit(main(args, extra))
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+        cli.run(lambda: main(args, extra))  # a ValueError or OSError: one `error:` line, exit 2
     except KeyboardInterrupt:
         print(
             "interrupted: the running runs were stopped; run the same command again to resume them",
