@@ -43,16 +43,22 @@ def test_a_negative_seed_among_the_seeds_is_refused_and_no_seed_starts(tmp_path,
 
 
 # 3: a resume shortened a finished run (its eval.jsonl cut back, its summary rewritten)
+def assert_resume_to_35_refused(cwd, run_dir) -> None:
+    """`--resume --total-episodes 35` of the 40-episode run in run_dir: one error line naming both, nothing touched."""
+    before = folder_bytes(run_dir)
+    argv = ["--resume", "--run-name", run_dir.name, "--total-episodes", "35"]
+    code, _, err = run_script("vdn_ca.py", cwd, *argv)
+    assert_one_line_error(code, err)
+    assert "--total-episodes 35" in err and "40" in err
+    assert folder_bytes(run_dir) == before
+
+
 def test_a_resume_that_would_shorten_a_finished_run_is_refused(finished, tmp_path):
     """The run's 40 episodes, its kept checkpoint at 30: --total-episodes 35 is above the checkpoint yet below
     the run; refused, the folder byte for byte as it was. 40 (as long) and 45 (longer) are resumes."""
     shutil.copytree(finished / "runs", tmp_path / "runs")
     run_dir = tmp_path / "runs" / "done"
-    before = folder_bytes(run_dir)
-    code, _, err = run_script("vdn_ca.py", tmp_path, "--resume", "--run-name", "done", "--total-episodes", "35")
-    assert_one_line_error(code, err)
-    assert "--total-episodes 35" in err and "40" in err
-    assert folder_bytes(run_dir) == before
+    assert_resume_to_35_refused(tmp_path, run_dir)
     code, _, err = run_script("vdn_ca.py", tmp_path, "--resume", "--run-name", "done", "--total-episodes", "45")
     assert code == 0, err[-3000:]
 
@@ -66,11 +72,7 @@ def test_a_resume_is_refused_to_shorten_a_run_extended_past_its_kept_checkpoint(
     more = ["--resume", "--run-name", "x", "--total-episodes", "40", "--checkpoint-every", "100"]
     assert run_script("vdn_ca.py", tmp_path, *more)[0] == 0
     run_dir = tmp_path / "runs" / "x"
-    before = folder_bytes(run_dir)
-    code, _, err = run_script("vdn_ca.py", tmp_path, "--resume", "--run-name", "x", "--total-episodes", "35")
-    assert_one_line_error(code, err)
-    assert "--total-episodes 35" in err and "40" in err
-    assert folder_bytes(run_dir) == before
+    assert_resume_to_35_refused(tmp_path, run_dir)
 
 
 # 4: a run name with a newline made a folder whose name broke the progress lines in two

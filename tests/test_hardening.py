@@ -82,13 +82,8 @@ def test_a_run_folder_in_use_is_refused_and_a_dead_holders_lock_taken_over(run_m
         holder.kill()
         holder.wait()
     # the holder is gone (killed, its lock file left behind): the OS freed its lock, so the run goes ahead
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "vdn_ca.py"), "--run-name", "x", *GRID_TINY],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    cmd = [sys.executable, str(ROOT / "vdn_ca.py"), "--run-name", "x", *GRID_TINY]
+    proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert (run_dir / "summary.json").exists()
 
@@ -138,13 +133,8 @@ def test_sigterm_checkpoints_and_the_resumed_run_equals_an_uninterrupted_one(tmp
 def test_a_finished_run_names_its_folder_records_provenance_and_drops_its_checkpoint(tmp_path):
     import json
 
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "vdn_ca.py"), "--run-name", "done", *GRID_TINY],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    cmd = [sys.executable, str(ROOT / "vdn_ca.py"), "--run-name", "done", *GRID_TINY]
+    proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stdout.splitlines()[0] == "run folder: runs/done"
     run_dir = tmp_path / "runs" / "done"

@@ -192,19 +192,8 @@ def test_smoke_run_follows_the_logging_contract(runs):
     assert [line.split(" | ")[0] for line in progress] == ["a: episode 2/6", "a: episode 4/6", "a: episode 6/6"]
     assert all("episodes/s" in line and "steps/s" in line and "ETA" in line for line in progress)
     assert any(f.startswith("events.out.tfevents") for f in os.listdir(run))
-    replay = subprocess.run(
-        [
-            sys.executable,
-            os.path.join(os.path.dirname(SCRIPT), "tools", "replay.py"),
-            str(run / "model.pt"),
-            "--out",
-            "a.mp4",
-        ],
-        cwd=cwd,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    cmd = [sys.executable, os.path.join(os.path.dirname(SCRIPT), "tools", "replay.py"), str(run / "model.pt")]
+    replay = subprocess.run([*cmd, "--out", "a.mp4"], cwd=cwd, capture_output=True, text=True, timeout=300)
     assert replay.returncode == 0 and "MADDPG, malfunction: True" in replay.stdout, replay.stderr
     assert (cwd / "a.mp4").stat().st_size > 0
     state_config = json.loads(read(cwd / "runs" / "s" / "config.json"))

@@ -307,21 +307,9 @@ def test_ca_mqf_smoke_run_writes_the_logging_contract(ca_run):
     assert summary["malfunction_episode"] == 3 and summary["n_updates"] > 0
     assert any(f.startswith("events.out.tfevents") for f in os.listdir(run_dir))
     # tools/replay.py plays the saved policy with the locked leg and films it
-    replay = subprocess.run(
-        [
-            sys.executable,
-            os.path.join(os.path.dirname(SCRIPT), "tools", "replay.py"),
-            str(run_dir / "model.pt"),
-            "--out",
-            "a.mp4",
-            "--episodes",
-            "2",
-        ],
-        cwd=ca_run,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    cmd = [sys.executable, os.path.join(os.path.dirname(SCRIPT), "tools", "replay.py"), str(run_dir / "model.pt")]
+    argv = [*cmd, "--out", "a.mp4", "--episodes", "2"]
+    replay = subprocess.run(argv, cwd=ca_run, capture_output=True, text=True, timeout=300)
     assert replay.returncode == 0, replay.stderr
     assert "CA-MQF, malfunction: True; 2 episodes" in replay.stdout and (ca_run / "a.mp4").stat().st_size > 0
 
