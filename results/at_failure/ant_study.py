@@ -1,0 +1,144 @@
+"""The Ant study with an empty memory at the failure, by the rule results/at_failure/README.md fixed before its runs
+finished: each run's drop, strict regain, final distance, collapse and peak |mean Q| after the failure, and the
+paired tests (empty minus kept memory per method; CA-MQF minus MQF under the better protocol).
+
+    python results/at_failure/ant_study.py   # writes results/at_failure/ant_study.md from the committed logs
+
+Kept memory: the Ant study's branches (results/ant_study/runs/study-*); empty memory: results/at_failure/runs/
+empty-*. A pair with a run still missing is listed as pending and left out of the tests.
+"""
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+from scipy.stats import binomtest, wilcoxon
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parents[1]
+sys.path.insert(0, str(ROOT))
+from tools.same_logs import scalars  # noqa: E402
+
+FAILURES = {"A": "agent_0+agent_3", "B": "agent_0+agent_1"}
+METHODS = {"mqf": "MQF", "ca-mqf": "CA-MQF"}
+SEEDS = (4, 5, 6, 7, 8)
+PROTOCOLS = {"kept": "results/ant_study/runs/study-lock-{f}__iqf_mqf_ca-{m}__{s}"}
+PROTOCOLS["empty"] = "results/at_failure/runs/empty-lock-{f}__iqf_mqf_ca-{m}__{s}"
+COLLAPSE, BUDGET = -100.0, 4000
+
+
+def measures(run_dir: Path) -> dict | None:
+    """The rule's measures of one run, or None if it has not finished."""
+    if not (run_dir / "summary.json").exists():
+        return None
+    rows = [json.loads(line) for line in open(run_dir / "eval.jsonl")]
+    before = next(r for r in rows if r["kind"] == "test" and r["phase"] == "before")
+    failure, d0 = before["episode"], before["origin_distance"]
+    evals = [r for r in rows if r["kind"] == "eval" and r["episode"] > failure]
+    distances = [r["origin_distance"] for r in evals]
+    regain = next(
+        (evals[i]["episode"] - failure for i in range(len(evals) - 1) if min(distances[i : i + 2]) >= 0.9 * d0), None
+    )
+    final_test = [r for r in rows if r["kind"] == "test" and r["episode"] == evals[-1]["episode"]][-1]
+    q = [
+        abs(v)
+        for (tag, step), v in scalars(run_dir).items()
+        if tag == "losses/q_taken_mean" and step > before["global_step"]
+    ]
+    return {
+        "D0": d0,
+        "drop": d0 - float(np.mean(distances[:5])),
+        "regain": regain,
+        "final": float(np.mean(distances[-5:])),
+        "collapse": final_test["team_return"] < COLLAPSE,
+        "peak |Q|": max(q) if q else math.nan,
+    }
+
+
+def wilson(k: int, n: int) -> str:
+    if n == 0:
+        return "–"
+    z, p = 1.959964, k / n
+    centre, half = (p + z * z / (2 * n)) / (1 + z * z / n), z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return f"{k}/{n} [{max(0.0, centre - half / (1 + z * z / n)):.2f}, {min(1.0, centre + half / (1 + z * z / n)):.2f}]"
+
+
+def paired(diffs: list[float]) -> str:
+    d = np.array(diffs)
+    if len(d) == 0:
+        return "no complete pair yet"
+    p = wilcoxon(d).pvalue if len(d) > 1 and np.any(d != 0) else math.nan
+    return f"n = {len(d)}, median {np.median(d):+.2f} m, {int((d > 0).sum())} of {len(d)} above 0, Wilcoxon p = {p:.3f}"
+
+
+def mcnemar(a: list[bool], b: list[bool]) -> str:
+    only_a, only_b = (
+        sum(x and not y for x, y in zip(a, b, strict=True)),
+        sum(y and not x for x, y in zip(a, b, strict=True)),
+    )
+    p = binomtest(min(only_a, only_b), only_a + only_b).pvalue if only_a + only_b else 1.0
+    return f"{only_a} pairs only kept, {only_b} only empty: exact McNemar p = {p:.3f}"
+
+
+def main() -> None:
+    runs = {
+        (proto, fail, m, s): measures(ROOT / path.format(f=FAILURES[fail], m=m, s=s))
+        for proto, path in PROTOCOLS.items()
+        for fail in FAILURES
+        for m in METHODS
+        for s in SEEDS
+    }
+    keys = ["D0", "drop", "regain", "final", "collapse", "peak |Q|"]
+    lines = ["# The Ant study with an empty memory at the failure, against the kept memory", ""]
+    lines += ["Made by `python results/at_failure/ant_study.py` from the committed logs, by the rule of README.md."]
+    lines += ["Distances in m (from the origin, mean of the evals' 20 episodes); regain: episodes from the failure to"]
+    lines += [
+        f"the first of two successive evals at 0.9 × D0 (– within {BUDGET}); collapse: final test return < −100.",
+        "",
+    ]
+    lines += ["| failure | method | seed | " + " | ".join(f"{k}: kept / empty" for k in keys) + " |"]
+    lines += ["|---" * (3 + len(keys)) + "|"]
+    fmt = {"regain": lambda v: "–" if v is None else str(v), "collapse": lambda v: "yes" if v else "no"}
+    fmt["peak |Q|"] = lambda v: f"{v:.0f}"
+    for fail in FAILURES:
+        for m, name in METHODS.items():
+            for s in SEEDS:
+                pair = [runs[(p, fail, m, s)] for p in PROTOCOLS]
+                cells = []
+                for k in keys:
+                    show = fmt.get(k, lambda v: f"{v:.2f}")
+                    cells.append(" / ".join("pending" if r is None else show(r[k]) for r in pair))
+                lines += [f"| {fail} | {name} | {s} | " + " | ".join(cells) + " |"]
+    lines += ["", "## Test 1: empty minus kept memory (pairs by failure and seed)", ""]
+    for m, name in METHODS.items():
+        pairs = [(runs[("kept", f, m, s)], runs[("empty", f, m, s)]) for f in FAILURES for s in SEEDS]
+        done = [(k, e) for k, e in pairs if k and e]
+        lines += [f"- {name}, final distance: {paired([e['final'] - k['final'] for k, e in done])}"]
+        kept_c, empty_c = [k["collapse"] for k, _ in done], [e["collapse"] for _, e in done]
+        lines += [f"  - collapses: kept {wilson(sum(kept_c), len(done))}, empty {wilson(sum(empty_c), len(done))}; "]
+        lines[-1] += mcnemar(kept_c, empty_c)
+        regained = [[r["regain"] is not None for r in pair] for pair in done]
+        lines += [f"  - regains (strict rule): kept {wilson(sum(a for a, _ in regained), len(done))}, "]
+        lines[-1] += f"empty {wilson(sum(b for _, b in regained), len(done))}"
+    medians = {p: np.median([r["final"] for (q, *_), r in runs.items() if q == p and r]) for p in PROTOCOLS}
+    better = max(medians, key=lambda p: medians[p] if not math.isnan(medians[p]) else -math.inf)
+    diffs = [
+        runs[(better, f, "ca-mqf", s)]["final"] - runs[(better, f, "mqf", s)]["final"]
+        for f in FAILURES
+        for s in SEEDS
+        if runs[(better, f, "ca-mqf", s)] and runs[(better, f, "mqf", s)]
+    ]
+    lines += ["", "## Test 2: CA-MQF minus MQF under the better protocol", ""]
+    lines += [f"- median final distance over each protocol's finished runs: kept {medians['kept']:.2f} m, "]
+    lines[-1] += f"empty {medians['empty']:.2f} m; the better: {better}"
+    lines += [f"- CA-MQF − MQF, final distance: {paired(diffs)}"]
+    missing = sorted(f"{f} {m} {s}" for (p, f, m, s), r in runs.items() if r is None)
+    lines += ["", f"Pending runs: {', '.join(missing) if missing else 'none'}.", ""]
+    (HERE / "ant_study.md").write_text("\n".join(lines))
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
