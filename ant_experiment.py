@@ -67,6 +67,8 @@ class Run(experiment.Run):
         self.saved, self.args = self.load(args.branch_from, args, this_command, may_change, TEAM_FILE)
         self.branched, self.source_dir = True, os.path.dirname(args.branch_from)
         self.team = not any(k in self.saved for k in ("memory", "optimizers", "rng"))  # tools/team.py's file
+        missing = [k for k in ("rng", "memory") if k not in self.saved and "optimizers" in self.saved]
+        experiment.check([(not missing, f"{args.branch_from} is incomplete: it lacks {', '.join(missing)}")])
         needs = "empty-memory-and-optimizer"
         fresh = not self.team or self.args.at_failure == needs
         message = f"{args.branch_from} is a team file (no memory or optimizer): it needs --at-failure {needs}"

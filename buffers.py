@@ -1,8 +1,6 @@
 """The grid-world scripts' replay memory (as CleanRL's scripts import Stable-Baselines3's replay buffer; the Ant
-scripts' JointReplayMemory is ant_buffers.py's).
-
-A preallocated numpy ring buffer; ``state_dict()`` returns tensors, so that a checkpoint holding a memory loads
-with ``torch.load(weights_only=True)``.
+scripts' JointReplayMemory is ant_buffers.py's): a preallocated numpy ring buffer whose ``state_dict()`` returns
+tensors, so that a checkpoint holding a memory loads with ``torch.load(weights_only=True)``.
 """
 
 import numpy as np

@@ -102,11 +102,9 @@ def common_rules(args, agents, counts=()) -> list:
 
 
 def at_failure(what: str, loop, memory, optimizers: dict) -> None:
-    """What the team keeps when an agent fails (--at-failure). keep: everything. empty-memory: the replay
-    memory is emptied, and learning waits until it holds the warm-up's transitions again (grid-world:
-    --batch-size; Ant: --learning-starts, gathered by the noisy greedy policy, not at random), as the authors'
-    transfer script, whose fresh trainers start with empty memories. empty-memory-and-optimizer: Adam's
-    moments and step counts start afresh too."""
+    """What the team keeps when an agent fails (--at-failure): keep: all; empty-memory: learning then waits until the
+    memory again holds the warm-up's transitions (grid-world: --batch-size; Ant: --learning-starts, gathered by the
+    noisy greedy policy), as in the authors' transfer script; empty-memory-and-optimizer: a fresh Adam too."""
     if what == "keep":
         return
     memory.clear()
@@ -135,10 +133,9 @@ def provenance(script: str) -> dict:
     found = {d.name for d in importlib.metadata.distributions()}
     versions = {p: importlib.metadata.version(p) for p in PACKAGES if p in found}
     out = dict(git_commit=commit or None, git_dirty=bool(dirty) if commit else None, cpu=cpu or platform.processor())
-    out["cpu_id"] = cpu_id
     # The code paths the numbers went through: MKL's branch and ATen's vector width (docs/run-folder.md)
     numerics = {k: os.environ.get(k) for k in ("MKL_CBWR", "ATEN_CPU_CAPABILITY")}
-    out["numerics"] = numerics | {"cpu_capability": torch.backends.cpu.get_cpu_capability()}
+    out |= {"cpu_id": cpu_id, "numerics": numerics | {"cpu_capability": torch.backends.cpu.get_cpu_capability()}}
     return out | dict(python=platform.python_version(), platform=platform.platform(), packages=versions)
 
 
@@ -202,6 +199,19 @@ def take_lock(run_dir: str):
     return lock  # keep it referenced: closing the file frees the lock
 
 
+def verdict(loop, args) -> str:
+    """The outcome in one line: who failed, the greedy test before the failure and the last (Ant: the distance)."""
+    before, end = loop.tests.get("before", {}), loop.tests.get("after", {})
+    who = " + ".join(loop.failed) or "nobody"
+    line = f"{who} failed ({args.malfunction_mode}) from episode {args.malfunction_episode}"
+    key, form = ("origin_distance", "{:.2f} m") if "origin_distance" in end else ("team_return", "{:+.0f}")
+    then, now = (form.format(test.get(key, math.nan)) for test in (before, end))
+    line += f"; {'distance' if key == 'origin_distance' else 'greedy team return'} {then} before, {now} at the end"
+    for agent in loop.failed if "consumed" in end else []:  # the grid-world
+        line += f"; {agent} {'reached' if end['consumed'][agent] else 'did not reach'} a resource"
+    return line
+
+
 class Run:
     """A run folder runs/<name>/ and its files: lock, config.json, eval.jsonl (one JSON row per greedy
     evaluation, test or alarm), TensorBoard events, checkpoint.pt, model.pt, summary.json. A fresh run, or
@@ -247,8 +257,6 @@ class Run:
     def load(self, path, args, given, may_change, needs=("args", "loop", "rng", "memory")):
         """The checkpoint at path and the run's options: the saved ones, but for those given that may change."""
         ckpt = load_checkpoint(path, self.script, self.format, needs)
-        missing = [k for k in ("rng", "memory") if k not in ckpt and "optimizers" in ckpt]
-        check([(not missing, f"{path} is incomplete: it lacks {', '.join(missing)}")])
         saved = ckpt["args"]
         differ = sorted(k for k in given - may_change if getattr(args, k) != saved.get(k))
         if differ:
@@ -257,8 +265,7 @@ class Run:
         return ckpt, type(args)(**saved | {k: getattr(args, k) for k in given})
 
     def start(self, config: dict) -> None:
-        """Take the folder's lock; a fresh run writes config.json (with its provenance) and starts its eval.jsonl,
-        a resumed one keeps the rows its checkpoint had (open_folder); TensorBoard, W&B, signals (open_logs)."""
+        """The lock, config.json (a fresh run's) and eval.jsonl (open_folder); TensorBoard, W&B, signals (open_logs)."""
         self.open_folder(config)
         self.open_logs()
 
@@ -389,8 +396,10 @@ class Run:
         summary = dict(method=method, env_id=env_id, seed=self.args.seed, **loop.tests)
         summary |= {"total_episodes": self.args.total_episodes, "malfunction_episode": self.args.malfunction_episode}
         summary |= {"wall_time_s": self.wall_time(loop), "global_step": loop.global_step, "n_updates": loop.n_updates}
+        summary |= {"failed": loop.failed, "verdict": verdict(loop, self.args)}
         with open(os.path.join(self.dir, "summary.json"), "w") as f:
             json.dump(summary, f, indent=2)
+        print(f"{self.name}: verdict: {summary['verdict']}", flush=True)
         if not self.args.keep_checkpoint and os.path.exists(self.checkpoint_path):
             os.remove(self.checkpoint_path)  # the run is complete: its checkpoint only held the way there
         self.writer.close()
