@@ -2,7 +2,7 @@
 finished: each run's drop, strict regain, final distance, collapse and peak |mean Q| after the failure, and the
 paired tests (empty minus kept memory per method; CA-MQF minus MQF under the better protocol).
 
-    python results/at_failure/ant_study.py   # writes results/at_failure/ant_study.md from the committed logs
+    python results/at_failure/ant_study.py [OUT]  # writes results/at_failure/ant_study.md (or OUT) from the logs
 
 Kept memory: the Ant study's branches (results/ant_study/runs/study-*); empty memory: results/at_failure/runs/
 empty-*. A pair with a run still missing is listed as pending and left out of the tests.
@@ -136,7 +136,7 @@ def main() -> None:
     lines += [f"- CA-MQF − MQF, final distance: {paired(diffs)}"]
     missing = sorted(f"{f} {m} {s}" for (p, f, m, s), r in runs.items() if r is None)
     lines += ["", f"Pending runs: {', '.join(missing) if missing else 'none'}.", ""]
-    (HERE / "ant_study.md").write_text("\n".join(lines))
+    (Path(sys.argv[1]) if len(sys.argv) > 1 else HERE / "ant_study.md").write_text("\n".join(lines))
     print("\n".join(lines))
 
 

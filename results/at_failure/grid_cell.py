@@ -1,7 +1,7 @@
 """The grid-world cell of results/at_failure/: Table I's VDN and CA-VDN with --at-failure empty-memory, paired by
 seed with Table I's runs (results/table1_batched/runs/, the same options but for --at-failure keep).
 
-    python results/at_failure/grid_cell.py   # writes results/at_failure/grid_cell.md from the committed logs
+    python results/at_failure/grid_cell.py [OUT]  # writes results/at_failure/grid_cell.md (or OUT) from the logs
 
 Per seed: the lowest greedy team return in the 500 episodes after the failure (the report's drop window), the
 lowest after the failure at all, the episodes from the failure to the first greedy episode in which green reaches
@@ -12,6 +12,7 @@ scipy can). Exploratory: these statistics were chosen after the runs' logs were 
 
 import json
 import os
+import sys
 
 import numpy as np
 from scipy.stats import wilcoxon
@@ -58,7 +59,8 @@ def main() -> None:
             lines[-1] += f"Wilcoxon p = {p:.3f}"
         never = {kind: sum(m["first rescue"] is None for m in rows) for kind, rows in table.items()}
         lines += [f"- first rescue never reached: kept {never['kept']}/10, empty {never['empty']}/10", ""]
-    with open(os.path.join(HERE, "grid_cell.md"), "w") as f:
+    out = sys.argv[1] if len(sys.argv) > 1 else os.path.join(HERE, "grid_cell.md")  # tests write elsewhere
+    with open(out, "w") as f:
         f.write("\n".join(lines))
     print("\n".join(lines))
 
