@@ -365,7 +365,8 @@ def test_a_script_has_no_fmt_skip_and_no_line_over_120_characters(script):
     """Fault 11: the scripts hid long lines behind fmt-skip comments; none may remain, nor a line over 120 columns."""
     with open(os.path.join(ROOT, script)) as f:
         lines = f.read().splitlines()
-    assert [n for n, line in enumerate(lines, 1) if "fmt: skip" in line] == []
+    marker = "fmt" + ": skip"  # spelt in two parts, so that this test's own source holds no such comment
+    assert [n for n, line in enumerate(lines, 1) if marker in line] == []
     assert [n for n, line in enumerate(lines, 1) if len(line) > 120] == []
 
 
