@@ -3,7 +3,7 @@ and which runs wrote the very same log.
 
     python tools/runner.py --protocol gridworld --workers 3 --workdir /tmp/table1     # the 30 runs again
     python tools/report.py --runs-dir /tmp/table1/runs --out-dir results/table1_batched
-    python studies/agreement.py results results/table1_batched --runs results/runs /tmp/table1/runs \
+    python studies/agreement.py results/table1 results/table1_batched --runs results/table1/runs /tmp/table1/runs \
         --out results/table1_batched/agreement.md
 
 Per Table I cell (phase x agent x method): both means with their 95% t intervals over seeds and whether the

@@ -2,7 +2,7 @@
 
     python tools/runner.py --script vdn_ca.py --seeds 1 2 3 4 5 --grid relational-graph=vdn,green_priority \\
         learning-rate=1e-3,3e-4 td-loss=squared,huber --name-prefix sens --workers 2     # (and the other cells)
-    python studies/sensitivity.py --runs-dir runs results/runs --out-dir results/sensitivity
+    python studies/sensitivity.py --runs-dir runs results/table1/runs --out-dir results/sensitivity
 
 Reads every complete grid-world run under the --runs-dir folders (config.json, summary.json, eval.jsonl),
 groups them into cells by (learning rate, TD loss, push reward) and method (IDQN, VDN, CA-VDN), and writes

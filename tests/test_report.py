@@ -611,16 +611,15 @@ def test_compare_without_runs_is_a_one_line_error(tmp_path):
 
 
 def test_report_refuses_to_overwrite_the_default_results_unless_told(tmp_path):
-    runs = tmp_path / "runs"
-    grid_run(runs, "gridworld__vdn__1", "VDN", 1, [6.0] * 4, [6.0] * 4)
-    (tmp_path / "results").mkdir()
-    (tmp_path / "results" / "table1.md").write_text("committed")
+    table1 = tmp_path / "results" / "table1"  # the defaults: Table I's committed runs and tables
+    grid_run(table1 / "runs", "gridworld__vdn__1", "VDN", 1, [6.0] * 4, [6.0] * 4)
+    (table1 / "table1.md").write_text("committed")
     cmd = [sys.executable, str(ROOT / "tools" / "report.py"), "--no-figures"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=tmp_path)
-    assert proc.returncode == 2 and "results/ already holds tables (table1.md)" in proc.stderr.splitlines()[-1]
-    assert (tmp_path / "results" / "table1.md").read_text() == "committed"
+    assert proc.returncode == 2 and "results/table1/ already holds tables (table1.md)" in proc.stderr.splitlines()[-1]
+    assert (table1 / "table1.md").read_text() == "committed"
     proc = subprocess.run([*cmd, "--force"], capture_output=True, text=True, timeout=120, cwd=tmp_path)
-    assert proc.returncode == 0 and (tmp_path / "results" / "table1.md").read_text() != "committed"
+    assert proc.returncode == 0 and (table1 / "table1.md").read_text() != "committed"
 
 
 def test_report_skips_a_run_whose_log_has_duplicated_or_backward_rows(tmp_path):

@@ -1,9 +1,11 @@
-"""Turn the training logs under runs/ into the paper's tables, recovery metrics and figures, offline.
+"""Turn the training logs of a runs folder into the paper's tables, recovery metrics and figures, offline.
 
-    python tools/report.py                                   # reads runs/, writes results/
-    python tools/report.py --include "gridworld__*" --out-dir results/grid
+    python tools/report.py --force         # Table I: reads results/table1/runs/, rewrites results/table1/
+    python tools/report.py --runs-dir results/ant_first/runs --out-dir results/ant_first   # the first Ant runs
+    python tools/report.py --runs-dir runs --out-dir my_results     # your own runs (tools/runner.py writes runs/)
+    python tools/report.py --runs-dir runs --include "gridworld__*" --out-dir my_results/grid
 
-Reads every runs/<run_name>/ (config.json, eval.jsonl, summary.json; the logging contract) and writes
+Reads every <runs-dir>/<run_name>/ (config.json, eval.jsonl, summary.json; the logging contract) and writes
   table1.md/.csv    grid-world: each agent's greedy reward and the sum, before/after the malfunction
   table2.md/.csv    Ant: episode return, the paper's 4x "team reward" and origin distance, before/after
   recovery.md/.csv  drop at the malfunction, episodes to recover, post-malfunction area under the curve
@@ -123,16 +125,19 @@ from report_tables import (  # noqa: E402, F401
     write_csv,
 )
 
+DEFAULT_OUT_DIR = "results/table1"  # Table I's committed tables (and its runs in runs/ there)
+
 
 @dataclass
 class Args:
-    runs_dir: str = "runs"
-    """folder holding one sub-folder per run (config.json, eval.jsonl, summary.json)"""
+    runs_dir: str = "results/table1/runs"
+    """folder holding one sub-folder per run (config.json, eval.jsonl, summary.json); the default holds Table I's
+    committed runs (tools/runner.py writes new runs to runs/)"""
     out_dir: str | None = None
-    """folder the tables (Markdown and CSV) and figures (PNG) are written to (default: results/, which
-    holds the committed tables: refused there unless given explicitly or with --force)"""
+    """folder the tables (Markdown and CSV) and figures (PNG) are written to (default: results/table1/, which
+    holds Table I's committed tables: refused there unless given explicitly or with --force)"""
     force: bool = False
-    """if toggled, overwrite the tables in the default --out-dir results/"""
+    """if toggled, overwrite the tables in the default --out-dir results/table1/"""
     include: list[str] = field(default_factory=lambda: ["*"])
     """use only runs whose folder name matches one of these glob patterns, e.g. "gridworld__*" """
     final_k: int = 10
@@ -165,7 +170,7 @@ def report(args: Args) -> list[Path]:
             f"no complete runs (summary.json) under {args.runs_dir}/; {len(incomplete)} incomplete skipped"
         )
     groups = group_runs(runs)
-    out = Path(args.out_dir or "results")
+    out = Path(args.out_dir or DEFAULT_OUT_DIR)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out-dir {out} is a file, not a folder")
     held = [f for f in ("table1.md", "table2.md", "recovery.md", "runs.csv") if (out / f).exists()]

@@ -8,7 +8,7 @@
 # It survives a lost workdir. The study's runs committed under results/ant_study/runs/ are copied into the workdir
 # first, so the runner skips them; a Table II run committed under results/ant_protocol/runs/ is skipped here. A team
 # whose malfunction.pt is gone is trained again to that file and stopped there (team below): the same seed on the
-# same CPU model trains the same team (history/README.md compares the logs).
+# same CPU model trains the same team (results/history/ant_study/README.md compares the logs).
 # Usage, from the repository root:
 #   results/ant_study/run_rest.sh /work/snap24 /work/snap25 /work/ant36
 # (the pre-training's snapshot, ced71fc; the branches' snapshot, 21b4b68; the workdir). SIGTERM to the runner that is
