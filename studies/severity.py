@@ -15,10 +15,14 @@ less), and the share of episodes that end upside down. "Lost" is healthy minus f
 with a Student-t 95% CI over the episodes: it describes that team only. The pooled rows give the mean over
 teams with a t CI over the teams (seeds), and each team's value. A locked leg is held at the angles it had
 at the branch point (the malfunction.pt's joint angles), as a branch of that team would hold it.
-Writes severity.md, severity.csv, severity.jsonl (per-episode values), fig_severity.png and provenance.json
-(per team: the file's SHA-256 and the commit and CPU that measured it). Each team's
+Writes severity.md, severity.csv, severity.jsonl (per-episode values: each team's healthy episodes, "mode":
+"healthy", then each failure's, so that every paired interval can be re-derived), fig_severity.png and
+provenance.json (per team: the file's SHA-256 and the commit and CPU that measured it). Each team's
 measurement is kept in <out-dir>/teams/ under the file's SHA-256, so a team added later, or a run cut off
-after some teams, measures only the teams not yet measured with the same --episodes and --pair-modes.
+after some teams, measures only the teams not yet measured with the same --episodes and --pair-modes. A cached
+team measured before the healthy episodes were stored plays only those (one play of the episodes, of a team's
+37) and keeps its rows: provenance.json gives that play's own commit and CPU, and how far its means lie from
+the rows' healthy means (0.0 each where it played the very episodes the rows were paired with).
 """
 
 from __future__ import annotations
@@ -50,6 +54,7 @@ import experiment  # noqa: E402
 import iqf_mqf_ca  # noqa: E402
 import maddpg  # noqa: E402
 
+HEALTHY_KEYS = ("distance", "team_return", "ctrl", "upside_down")  # the per-episode values, each row's *_healthy
 FAILURES = [("zero", None), ("lock", None), ("reversed", None), ("weak", 0.25), ("noisy", 0.5), ("noisy", 1.0)]
 
 
@@ -134,6 +139,7 @@ def measure(path: str, episodes: int, pair_modes: list[str], raw) -> list[dict]:
     agents = list(env.agents)
     env.set_malfunction(None)
     healthy = play(env, policy, args.seed, episodes)
+    raw.write(json.dumps(healthy_record(path, args.seed, healthy)) + "\n")
     rows = []
     for mode, strength, legs in failures(agents, pair_modes):
         angles = np.concatenate([joint_angles[a] for a in legs]) if mode == "lock" else None
@@ -157,6 +163,40 @@ def measure(path: str, episodes: int, pair_modes: list[str], raw) -> list[dict]:
     return rows
 
 
+def healthy_record(path: str, seed: int, healthy: dict) -> dict:
+    """The healthy episodes' line of severity.jsonl: the failures' format, mode "healthy" and no leg."""
+    return {"team": path, "seed": seed, "mode": "healthy", "legs": []} | healthy
+
+
+def healthy_gap(healthy: dict, rows: list[dict]) -> dict:
+    """Per measure, the mean of these healthy episodes minus the rows' healthy mean (the largest gap over the
+    rows, which all hold the same one): 0.0 each where these are the episodes the rows were paired with."""
+    gaps = {}
+    for key in HEALTHY_KEYS:
+        mean = float(np.mean(healthy[key]))
+        gaps[key] = max((mean - r[f"{key}_healthy"] for r in rows), key=abs)
+    return gaps
+
+
+def remeasure_healthy(path: str, saved: dict, cached: Path) -> dict:
+    """A cache written before the healthy episodes were stored: play only those (the rows stay as they are,
+    whatever this CPU gives), insert their line before the failures' and record their own provenance."""
+    print(f"{path}: measured before ({cached}) without its healthy episodes: playing those only", flush=True)
+    torch.set_num_threads(1)
+    policy, args, env, _ = load_team(path)
+    env.set_malfunction(None)
+    healthy = play(env, policy, args.seed, saved["episodes"])
+    record = healthy_record(path, args.seed, healthy)
+    gaps = healthy_gap(healthy, saved["rows"])
+    print(f"{path}: healthy means minus the rows' healthy means: {gaps}", flush=True)
+    saved["raw"] = [{k: v for k, v in record.items() if k != "team"}, *saved["raw"]]
+    saved["healthy_remeasured"] = {"measured_with": experiment.provenance(__file__), "mean_minus_rows": gaps}
+    tmp = cached.with_suffix(".tmp")
+    tmp.write_text(json.dumps(saved))
+    os.replace(tmp, cached)
+    return saved
+
+
 def sha256(path: str) -> str:
     digest = hashlib.sha256()
     with open(path, "rb") as f:
@@ -174,9 +214,13 @@ def measure_team(job: tuple) -> tuple[list[dict], str, dict]:
     try:
         saved = json.loads(cached.read_text())
         if {k: saved.get(k) for k in key} == key:
+            if not any(r["mode"] == "healthy" for r in saved["raw"]):
+                saved = remeasure_healthy(path, saved, cached)
             rows = [r | {"team": path} for r in saved["rows"]]
             lines = "".join(json.dumps({"team": path} | r) + "\n" for r in saved["raw"])
             record = {"team": path, "sha256": key["sha256"], "measured_with": saved.get("measured_with")}
+            if "healthy_remeasured" in saved:
+                record["healthy_remeasured"] = saved["healthy_remeasured"]
             print(f"{path}: measured before ({cached}), read back", flush=True)
             return rows, lines, record
     except (OSError, ValueError, KeyError, TypeError, AttributeError):

@@ -54,10 +54,12 @@ def test_the_map_covers_every_mode_leg_and_pair_and_pools_over_teams(team, tmp_p
     assert rows[:per_team] == rows[per_team:]  # the same team in two worker processes: the same numbers
     assert {r["failure"] for r in rows} == {"zero", "lock", "reversed", "weak 0.25", "noisy 0.5", "noisy 1"}
     raw = [json.loads(line) for line in open(out / "severity.jsonl")]
-    assert len(raw) == 2 * per_team and all(len(r["distance"]) == 2 for r in raw)
+    assert len(raw) == 2 * (1 + per_team) and all(len(r["distance"]) == 2 for r in raw)
+    assert [r["mode"] for r in raw].count("healthy") == 2 and raw[0]["mode"] == "healthy" and raw[0]["legs"] == []
     first = rows[0]
     lost = float(first["distance_healthy"]) - float(first["distance_failed"])
     assert abs(lost - float(first["distance_lost"])) < 1e-9  # lost = healthy - failed
+    assert float(first["distance_healthy"]) == sum(raw[0]["distance"]) / 2  # the healthy line the rows paired with
     table = (out / "severity.md").read_text()
     assert "± 0.00" in table  # the same team twice: the CI over teams is zero
     assert (out / "fig_severity.png").stat().st_size > 0
@@ -84,6 +86,29 @@ def test_a_team_measured_before_is_read_back_and_writes_the_same_map(team, tmp_p
     other = subprocess.run([*cmd, "--episodes", "3"], env=ENV, capture_output=True, text=True, check=True)
     assert "read back" not in other.stdout
     assert all(len(json.loads(line)["distance"]) == 3 for line in open(out / "severity.jsonl"))
+
+
+def test_a_cache_without_its_healthy_episodes_plays_only_those_and_keeps_its_rows(team, tmp_path):
+    """A team measured before severity.jsonl held the healthy episodes (teams 4 and 5 of results/severity):
+    reading its cache back plays the healthy episodes only, and on this CPU they are the very episodes the rows
+    were paired with, so the map is byte-identical to a fresh one and the means' gaps are 0.0."""
+    out = tmp_path / "sev"
+    cmd = [sys.executable, str(ROOT / "studies" / "severity.py"), str(team), "--episodes", "2", "--out-dir", str(out)]
+    subprocess.run(cmd, env=ENV, capture_output=True, text=True, check=True)
+    names = ["severity.md", "severity.csv", "severity.jsonl"]
+    fresh = {n: (out / n).read_bytes() for n in names}
+    (cache,) = (out / "teams").glob("*.json")
+    saved = json.loads(cache.read_text())
+    saved["raw"] = [r for r in saved["raw"] if r["mode"] != "healthy"]  # as the caches written before
+    cache.write_text(json.dumps(saved))
+    again = subprocess.run(cmd, env=ENV, capture_output=True, text=True, check=True)
+    assert "playing those only" in again.stdout and "m lost" not in again.stdout  # no failure played again
+    assert {n: (out / n).read_bytes() for n in names} == fresh
+    (record,) = json.loads((out / "provenance.json").read_text())["teams"]
+    assert record["healthy_remeasured"]["mean_minus_rows"] == dict.fromkeys(severity.HEALTHY_KEYS, 0.0)
+    assert "git_commit" in record["healthy_remeasured"]["measured_with"]
+    third = subprocess.run(cmd, env=ENV, capture_output=True, text=True, check=True)
+    assert "playing those only" not in third.stdout and "read back" in third.stdout  # kept in the cache
 
 
 def test_a_file_that_is_not_a_malfunction_pt_is_a_one_line_error(tmp_path):
