@@ -7,12 +7,14 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "studies"))
 import severity  # noqa: E402
+from report_stats import mean_ci  # noqa: E402
 
 ENV = os.environ | {"MUJOCO_GL": "egl"}
 TINY = ["--total-episodes", "4", "--malfunction-episode", "2", "--eval-every", "2", "--eval-episodes", "1"]
@@ -109,6 +111,27 @@ def test_a_cache_without_its_healthy_episodes_plays_only_those_and_keeps_its_row
     assert "git_commit" in record["healthy_remeasured"]["measured_with"]
     third = subprocess.run(cmd, env=ENV, capture_output=True, text=True, check=True)
     assert "playing those only" not in third.stdout and "read back" in third.stdout  # kept in the cache
+
+
+def test_the_committed_paired_intervals_re_derive_from_the_committed_episodes():
+    """results/severity/severity.jsonl holds each team's healthy episodes beside its failures': every row's
+    losses (healthy minus failed, paired by episode) and their t 95% half-widths in severity.csv follow from
+    them, and the healthy means are the rows' healthy means."""
+    folder = ROOT / "results" / "severity"
+    raw = [json.loads(line) for line in open(folder / "severity.jsonl")]
+    healthy = {r["team"]: r for r in raw if r["mode"] == "healthy"}
+    failed = {(r["team"], r["mode"], "+".join(r["legs"])): r for r in raw if r["mode"] != "healthy"}
+    rows = list(csv.DictReader(open(folder / "severity.csv")))
+    assert set(healthy) == {r["team"] for r in rows} and len(failed) == len(rows) == 3 * 36
+    for row in rows:
+        base, hit = healthy[row["team"]], failed[row["team"], row["failure"], row["legs"]]
+        for key in ("distance", "team_return", "ctrl"):
+            assert float(row[f"{key}_healthy"]) == float(np.mean(base[key]))
+            mean, half, n = mean_ci(np.array(base[key]) - np.array(hit[key]))
+            assert (float(row[f"{key}_lost"]), float(row[f"{key}_lost_half"]), n) == (mean, half, 200)
+        assert float(row["upside_down_healthy"]) == float(np.mean(base["upside_down"]))
+    protocol = next(r for r in rows if r["seed"] == "4" and r["failure"] == "zero" and r["legs"] == "agent_1")
+    assert f"{float(protocol['distance_lost']):.2f} ± {float(protocol['distance_lost_half']):.2f}" == "4.08 ± 0.78"
 
 
 def test_a_file_that_is_not_a_malfunction_pt_is_a_one_line_error(tmp_path):
