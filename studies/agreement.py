@@ -28,6 +28,7 @@ from scipy.stats import fisher_exact, mannwhitneyu
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))  # tools/: report's helpers, cli
 import cli  # noqa: E402
+import logs  # noqa: E402
 
 
 @dataclass
@@ -125,10 +126,11 @@ def rescue_rows(committed: list[dict], regenerated: list[dict], times: tuple[dic
 
 
 def same_logs(committed: str, regenerated: str) -> tuple[int, int]:
-    runs = sorted(p.name for p in Path(committed).glob("gridworld__*") if (p / "eval.jsonl").is_file())
+    runs = sorted(p.name for p in Path(committed).glob("gridworld__*") if logs.eval_path(p))
+    # eval_bytes: the bytes the script wrote, whether a folder holds eval.jsonl or its light form
     same = sum(
-        (Path(regenerated) / r / "eval.jsonl").is_file()
-        and (Path(committed) / r / "eval.jsonl").read_bytes() == (Path(regenerated) / r / "eval.jsonl").read_bytes()
+        logs.eval_path(Path(regenerated) / r) is not None
+        and logs.eval_bytes(Path(committed) / r) == logs.eval_bytes(Path(regenerated) / r)
         for r in runs
     )
     return same, len(runs)

@@ -27,6 +27,7 @@ from scipy import stats
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))  # tools/: report's helpers, cli
 import cli  # noqa: E402
+import logs  # noqa: E402
 from report import read_jsonl, wilson  # noqa: E402
 
 
@@ -43,8 +44,8 @@ class Args:
 
 
 def curves(run_dir: Path, kind: str, until: int, metric: str) -> dict[int, float]:
-    path = run_dir / "eval.jsonl"
-    if not path.is_file():
+    path = logs.eval_path(run_dir)  # eval.jsonl or its light form
+    if path is None:
         raise ValueError(f"{run_dir} has no eval.jsonl")
     rows = read_jsonl(path, lambda msg: print(f"warning: {msg}", file=sys.stderr))
     rows = [r for r in rows if r.get("kind", "eval") == kind and r["episode"] <= until and r.get(metric) is not None]

@@ -18,11 +18,13 @@ import csv
 import json
 import os
 import sys
+from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "tools"))
 import cli  # noqa: E402
+import logs  # noqa: E402
 from report import md_table, wilson  # noqa: E402
 
 
@@ -31,8 +33,7 @@ def read_run(run_dir: str) -> dict | None:
         config = json.load(f)
     if config.get("detection", "oracle") == "oracle" or not os.path.exists(os.path.join(run_dir, "summary.json")):
         return None
-    with open(os.path.join(run_dir, "eval.jsonl")) as f:
-        rows = [json.loads(line) for line in f]
+    rows = [json.loads(line) for line in logs.eval_rows(Path(run_dir))]  # eval.jsonl or eval.jsonl.xz
     failure = next(r for r in rows if r["kind"] == "test")  # written right before the failure
     alarm = next((r for r in rows if r["kind"] == "alarm"), None)
     row = {"run": os.path.basename(run_dir), "seed": config["seed"], "mode": config.get("malfunction_mode", "")}

@@ -31,6 +31,7 @@ import argparse
 import math
 import os
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -69,17 +70,10 @@ def first_crossing(stat: list[float], threshold: float, start: int) -> float:
 
 def tensorboard_returns(run_dir: str) -> list[float]:
     """A run folder's charts/episodic_return in step order, each step once (a resumed run logs the episodes
-    after its checkpoint again, with the same values)."""
-    import glob
+    after its checkpoint again; the superseded ones are dropped), from its events or their light form."""
+    import logs  # tools/logs.py
 
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    values = {}
-    for path in sorted(glob.glob(os.path.join(run_dir, "events.out.tfevents.*"))):
-        events = EventAccumulator(path, size_guidance={"scalars": 0})
-        events.Reload()
-        if "charts/episodic_return" in events.Tags()["scalars"]:
-            values |= {e.step: e.value for e in events.Scalars("charts/episodic_return")}
+    values = {step: v for (tag, step), v in logs.scalars(Path(run_dir)).items() if tag == "charts/episodic_return"}
     if not values:
         raise ValueError(f"{run_dir}: no charts/episodic_return in its TensorBoard logs")
     return [values[step] for step in sorted(values)]

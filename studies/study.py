@@ -47,6 +47,7 @@ from scipy import stats
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))  # tools/: report's helpers, cli
 import cli  # noqa: E402
+import logs  # noqa: E402  (eval.jsonl or its light form)
 from report_stats import censored_quantiles, mean_ci, wilson  # noqa: E402
 
 WINDOW, REGAIN = 5, 0.9  # evals averaged before / after the failure and at the end; the share to regain
@@ -94,7 +95,7 @@ def load(args: Args) -> list[dict]:
     for folder in sorted(Path(args.runs_dir).iterdir()):
         if not folder.is_dir() or not any(fnmatch.fnmatch(folder.name, p) for p in args.include):
             continue
-        if not (folder / "config.json").is_file() or not (folder / "eval.jsonl").is_file():
+        if not (folder / "config.json").is_file() or logs.eval_path(folder) is None:
             continue
         finished = (folder / "summary.json").is_file()
         if not finished and not args.unfinished:
@@ -108,7 +109,7 @@ def load(args: Args) -> list[dict]:
             method = f"CA-MQF [{labels.get(graph, graph)}]"
         strength = config.get("malfunction_strength")
         failure = config["malfunction_mode"] + ("" if strength is None else f" {strength:g}")
-        rows = [json.loads(line) for line in (folder / "eval.jsonl").read_text().splitlines() if line.strip()]
+        rows = [json.loads(line) for line in logs.eval_rows(folder) if line.strip()]
         try:
             metrics = run_metrics(rows, config["malfunction_episode"])
         except ValueError as e:  # a run still before its failure, say

@@ -611,8 +611,9 @@ def test_compare_without_runs_is_a_one_line_error(tmp_path):
 
 
 def test_report_refuses_to_overwrite_the_default_results_unless_told(tmp_path):
-    table1 = tmp_path / "results" / "table1"  # the defaults: Table I's committed runs and tables
-    grid_run(table1 / "runs", "gridworld__vdn__1", "VDN", 1, [6.0] * 4, [6.0] * 4)
+    table1 = tmp_path / "results" / "table1"  # the default --out-dir: Table I's committed tables
+    grid_run(tmp_path / "runs", "gridworld__vdn__1", "VDN", 1, [6.0] * 4, [6.0] * 4)  # the default --runs-dir
+    table1.mkdir(parents=True)
     (table1 / "table1.md").write_text("committed")
     cmd = [sys.executable, str(ROOT / "tools" / "report.py"), "--no-figures"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=tmp_path)

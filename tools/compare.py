@@ -7,21 +7,20 @@ they reached (an ablation table; tools/report.py instead pools seeds of one meth
     python tools/compare.py --runs-dir runs --partial        # also the runs still going (a probe to watch)
     python tools/compare.py --runs-dir runs --partial --until-episode 4000   # every run cut at one budget
 
-Per run: the options whose values differ across the compared runs; the greedy test before the
-malfunction (team return, origin distance for the Ant); the mean of the last --final-k eval rows; and,
-where the run folder holds its TensorBoard events, the peaks of the learning diagnostics: the loss, the
-squared-error TD loss before and after the malfunction, |mean Q_tot| and the gradient norm (a diverging
-Q-function shows here first). With --partial, runs without a summary.json (still going, or stopped) are
-listed too, with the episode their eval log reaches; --until-episode cuts every run's log (eval rows and
-diagnostics) at one episode, so runs of different lengths compare at a common budget. Writes compare.md
-and compare.csv into --out-dir (default: the first --runs-dir).
+Per run: the options whose values differ across the compared runs; the greedy test before the malfunction (team
+return, origin distance for the Ant); the mean of the last --final-k eval rows; and, where the run folder holds its
+TensorBoard scalars (events, or scalars.jsonl.xz: tools/logs.py), the peaks of the learning diagnostics: the loss, the
+squared-error TD loss before and after the malfunction, |mean Q_tot| and the gradient norm (a diverging Q-function
+shows here first). With --partial, runs without a summary.json (still going, or stopped) are listed too, with the
+episode their eval log reaches; --until-episode cuts every run's log (eval rows and diagnostics) at one episode, so
+runs of different lengths compare at a common budget. Writes compare.md and compare.csv into --out-dir (default: the
+first --runs-dir).
 """
 
 from __future__ import annotations
 
 import csv
 import json
-import logging
 import math
 import sys
 from dataclasses import dataclass, field
@@ -31,6 +30,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import cli  # noqa: E402
+import logs  # noqa: E402
 from report import Run, load_runs, out_of_order, read_jsonl  # noqa: E402  (the same tolerant log reader as the report)
 
 IGNORED = {"run_name", "exp_name", "resume", "save_model", "capture_video", "log_every", "checkpoint_every"}
@@ -69,21 +69,13 @@ def diagnostics(run_dir: Path, split_step: int | None, until_step: float = math.
     malfunction's global step and after it; the largest |mean Q_tot of the taken actions|; the largest
     gradient norm."""
     peaks = dict.fromkeys(DIAGNOSTICS, math.nan)
-    if not any(run_dir.glob("events.out.tfevents.*")):
+    values = logs.scalars(run_dir)  # TensorBoard events or their light form (a resumed run's superseded dropped)
+    if not values:
         return peaks
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    # A resumed run's events restart at its checkpoint; the accumulator drops the superseded ones (and
-    # would log a warning per run saying so).
-    logging.getLogger("tensorboard").setLevel(logging.ERROR)
-    events = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
-    events.Reload()
-    tags = events.Tags()["scalars"]
-    series = {
-        t: [(e.step, e.value) for e in events.Scalars(t) if e.step <= until_step]
-        for t in tags
-        if t.startswith("losses/")
-    }
+    series = {}
+    for (tag, step), value in values.items():
+        if tag.startswith("losses/") and step <= until_step:
+            series.setdefault(tag, []).append((step, value))
 
     def peak(tag, keep=lambda step: True, f=lambda v: v):
         values = [f(v) for step, v in series.get(tag, []) if keep(step)]
@@ -106,7 +98,7 @@ def partial_run(run_dir: Path, warn) -> Run | None:
         config = json.loads((run_dir / "config.json").read_text())
     except (OSError, json.JSONDecodeError):
         return None
-    rows = read_jsonl(run_dir / "eval.jsonl", warn) if (run_dir / "eval.jsonl").is_file() else []
+    rows = read_jsonl(path, warn) if (path := logs.eval_path(run_dir)) else []
     if out_of_order(rows):
         return None
     tests = [r for r in rows if r.get("kind") == "test" and r.get("phase") == "before"]

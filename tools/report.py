@@ -1,11 +1,12 @@
 """Turn the training logs of a runs folder into the paper's tables, recovery metrics and figures, offline.
 
-    python tools/report.py --force         # Table I: reads results/table1/runs/, rewrites results/table1/
+    python tools/report.py --out-dir my_results     # your runs (runs/, where the scripts and tools/runner.py write)
+    python tools/report.py --include "gridworld__*" --out-dir my_results/grid
+    python tools/report.py --runs-dir results/table1/runs --out-dir results/table1    # Table I, from its logs
     python tools/report.py --runs-dir results/ant_first/runs --out-dir results/ant_first   # the first Ant runs
-    python tools/report.py --runs-dir runs --out-dir my_results     # your own runs (tools/runner.py writes runs/)
-    python tools/report.py --runs-dir runs --include "gridworld__*" --out-dir my_results/grid
 
-Reads every <runs-dir>/<run_name>/ (config.json, eval.jsonl, summary.json; the logging contract) and writes
+Reads every <runs-dir>/<run_name>/ (config.json, eval.jsonl or its light form eval.jsonl.xz, summary.json; the
+logging contract) and writes
   table1.md/.csv    grid-world: each agent's greedy reward and the sum, before/after the malfunction
   table2.md/.csv    Ant: episode return, the paper's 4x "team reward" and origin distance, before/after
   recovery.md/.csv  drop at the malfunction, episodes to recover, post-malfunction area under the curve
@@ -125,14 +126,14 @@ from report_tables import (  # noqa: E402, F401
     write_csv,
 )
 
-DEFAULT_OUT_DIR = "results/table1"  # Table I's committed tables (and its runs in runs/ there)
+DEFAULT_OUT_DIR = "results/table1"  # Table I's committed tables: the protocol's runs/ reported where the paper's are
 
 
 @dataclass
 class Args:
-    runs_dir: str = "results/table1/runs"
-    """folder holding one sub-folder per run (config.json, eval.jsonl, summary.json); the default holds Table I's
-    committed runs (tools/runner.py writes new runs to runs/)"""
+    runs_dir: str = "runs"
+    """folder holding one sub-folder per run (config.json, eval.jsonl, summary.json): runs/ is where the scripts
+    and tools/runner.py write them; Table I's committed runs are in results/table1/runs"""
     out_dir: str | None = None
     """folder the tables (Markdown and CSV) and figures (PNG) are written to (default: results/table1/, which
     holds Table I's committed tables: refused there unless given explicitly or with --force)"""

@@ -15,6 +15,8 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+import logs  # tools/logs.py: eval.jsonl or its light form, eval.jsonl.xz
+
 METHOD_ORDER = ("IDQN", "VDN", "CA-VDN", "IQF", "MQF", "CA-MQF", "MADDPG")
 
 
@@ -79,7 +81,7 @@ def json_type(value) -> str:
 def read_jsonl(path: Path, warn) -> list[dict]:
     """Rows of a JSONL log; an unparsable last line (killed mid-write) is dropped with a warning, and so is
     a line that is JSON but not an object (a row is an object)."""
-    lines = path.read_text(errors="replace").splitlines()
+    lines = logs.read_text(path, errors="replace").splitlines()
     rows = []
     for i, line in enumerate(lines):
         if not line.strip():
@@ -130,8 +132,8 @@ def load_runs(runs_dir: Path, include: list[str], warn) -> tuple[list[Run], list
     """(complete runs, names of incomplete ones). Raises ValueError if there are no run logs at all."""
     if not runs_dir.is_dir():
         raise ValueError(f"no run logs: {runs_dir}/ does not exist")
-    logs = ("config.json", "eval.jsonl", "summary.json")
-    dirs = [d for d in sorted(runs_dir.iterdir()) if d.is_dir() and any((d / f).is_file() for f in logs)]
+    names = ("config.json", logs.EVAL, logs.EVAL_XZ, "summary.json")
+    dirs = [d for d in sorted(runs_dir.iterdir()) if d.is_dir() and any((d / f).is_file() for f in names)]
     dirs = [d for d in dirs if any(fnmatch.fnmatch(d.name, p) for p in include)]
     if not dirs:
         raise ValueError(f"no run logs (config.json, eval.jsonl, summary.json) under {runs_dir}/ matching {include}")
@@ -148,7 +150,7 @@ def load_runs(runs_dir: Path, include: list[str], warn) -> tuple[list[Run], list
             incomplete.append(d.name)
             continue
         config, summary = parsed.get("config.json", {}), parsed.get("summary.json")
-        rows = read_jsonl(d / "eval.jsonl", warn) if (d / "eval.jsonl").is_file() else []
+        rows = read_jsonl(path, warn) if (path := logs.eval_path(d)) else []
         if fault := bad_episode(rows):
             warn(f"{d}: eval.jsonl has {fault}; run skipped")
             incomplete.append(d.name)

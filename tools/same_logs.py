@@ -14,11 +14,14 @@ bad input.
 
 from __future__ import annotations
 
-import logging
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import tyro
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # tools/, as when run as a script
+import logs  # noqa: E402
 
 MACHINE_TAGS = {"charts/SPS"}  # wall-clock measures: they differ between identical runs
 
@@ -26,29 +29,17 @@ MACHINE_TAGS = {"charts/SPS"}  # wall-clock measures: they differ between identi
 @dataclass
 class Args:
     run_a: tyro.conf.Positional[Path]
-    """a run folder (with eval.jsonl and/or TensorBoard events)"""
+    """a run folder (with eval.jsonl and/or TensorBoard events, or their light form: tools/logs.py)"""
     run_b: tyro.conf.Positional[Path]
     """the run folder to compare it with"""
     show: int = 5
     """differences to print"""
 
 
-def eval_rows(run_dir: Path) -> list[str]:
-    path = run_dir / "eval.jsonl"
-    return path.read_text().splitlines() if path.exists() else []
-
-
 def scalars(run_dir: Path) -> dict[tuple[str, int], float]:
-    """(tag, step) -> value over the folder's event files; a resumed run's superseded events are dropped."""
-    if not any(run_dir.glob("events.out.tfevents.*")):
-        return {}
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    logging.getLogger("tensorboard").setLevel(logging.ERROR)
-    events = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
-    events.Reload()
-    tags = [t for t in events.Tags()["scalars"] if t not in MACHINE_TAGS]
-    return {(t, e.step): e.value for t in tags for e in events.Scalars(t)}
+    """(tag, step) -> value of the run's scalars (TensorBoard events or their light form, tools/logs.py), but for
+    the machine's measures."""
+    return {k: v for k, v in logs.scalars(run_dir).items() if k[0] not in MACHINE_TAGS}
 
 
 def compare(run_a: Path, run_b: Path) -> tuple[list[str], list[str]]:
@@ -56,7 +47,7 @@ def compare(run_a: Path, run_b: Path) -> tuple[list[str], list[str]]:
     for run_dir in (run_a, run_b):
         if not run_dir.is_dir():
             raise ValueError(f"{run_dir} is not a run folder")
-    rows_a, rows_b = eval_rows(run_a), eval_rows(run_b)
+    rows_a, rows_b = logs.eval_rows(run_a), logs.eval_rows(run_b)
     a, b = scalars(run_a), scalars(run_b)
     if not (rows_a and rows_b) and not (a and b):
         raise ValueError("the two folders have neither eval.jsonl rows nor TensorBoard scalars in common")

@@ -19,7 +19,7 @@ from scipy.stats import binomtest, wilcoxon
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
 sys.path.insert(0, str(ROOT))
-from tools.same_logs import scalars  # noqa: E402
+from tools.logs import eval_rows, scalars  # noqa: E402  (eval.jsonl, events, or their light form)
 
 FAILURES = {"A": "agent_0+agent_3", "B": "agent_0+agent_1"}
 METHODS = {"mqf": "MQF", "ca-mqf": "CA-MQF"}
@@ -33,7 +33,7 @@ def measures(run_dir: Path) -> dict | None:
     """The rule's measures of one run, or None if it has not finished."""
     if not (run_dir / "summary.json").exists():
         return None
-    rows = [json.loads(line) for line in open(run_dir / "eval.jsonl")]
+    rows = [json.loads(line) for line in eval_rows(run_dir)]
     before = next(r for r in rows if r["kind"] == "test" and r["phase"] == "before")
     failure, d0 = before["episode"], before["origin_distance"]
     evals = [r for r in rows if r["kind"] == "eval" and r["episode"] > failure]

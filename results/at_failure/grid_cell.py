@@ -13,12 +13,16 @@ scipy can). Exploratory: these statistics were chosen after the runs' logs were 
 import json
 import os
 import sys
+from pathlib import Path
 
 import numpy as np
 from scipy.stats import wilcoxon
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(os.path.dirname(HERE))
+sys.path.insert(0, os.path.join(ROOT, "tools"))
+from logs import eval_rows  # noqa: E402  (eval.jsonl or its light form, eval.jsonl.xz)
+
 FAILURE, SEEDS = 5000, range(1, 11)
 LOGS = {
     "kept": "results/table1_batched/runs/gridworld__{m}__{s}",
@@ -27,8 +31,7 @@ LOGS = {
 
 
 def measures(folder: str) -> dict:
-    with open(os.path.join(ROOT, folder, "eval.jsonl")) as f:
-        evals = [row for row in map(json.loads, f) if row["kind"] == "eval"]
+    evals = [row for row in map(json.loads, eval_rows(Path(ROOT, folder))) if row["kind"] == "eval"]
     after = [row for row in evals if row["episode"] > FAILURE]
     rescued = [row["episode"] - FAILURE for row in after if row["consumed"]["green"]]
     return {

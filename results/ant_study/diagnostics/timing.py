@@ -14,7 +14,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[3]
 sys.path.insert(0, str(ROOT / "tools"))
-from same_logs import scalars  # noqa: E402  (the project's event reader: a resumed run's superseded events dropped)
+from logs import eval_rows, scalars  # noqa: E402  (the project's log readers: events or their light form)
 
 RUNS, Q_ALARM, RETURN_ALARM = ROOT / "results" / "ant_study" / "runs", 400.0, -100.0
 
@@ -22,7 +22,7 @@ print("| run | Q passes 400 at env step | eval before it: episode, distance (m),
 print("|---|---|---|---|")
 for run in sorted(RUNS.glob("study-*")):
     config = json.loads((run / "config.json").read_text())
-    rows = [json.loads(line) for line in (run / "eval.jsonl").read_text().splitlines() if line.strip()]
+    rows = [json.loads(line) for line in eval_rows(run) if line.strip()]
     evals = [r for r in rows if r["kind"] == "eval" and r["episode"] > config["malfunction_episode"]]
     failed_at = max(r["global_step"] for r in rows if r["episode"] <= config["malfunction_episode"])
     q = sorted(
