@@ -108,6 +108,15 @@ def test_bad_input_is_one_error_line(tmp_path):
         assert len(proc.stderr.strip().splitlines()) == 1
 
 
+def test_results_are_committed_light_and_weigh_at_most_40_mb():
+    """Every run folder under results/ holds the light format (no eval.jsonl, no event files: `tools/logs.py pack`
+    before committing), and results/ as a whole stays within 40 MB."""
+    files = [p for p in (ROOT / "results").rglob("*") if p.is_file()]
+    heavy = [p for p in files if p.name == "eval.jsonl" or p.name.startswith("events.out.tfevents.")]
+    assert heavy == [], f"pack these first: python tools/logs.py pack {heavy[0].parent}"
+    assert sum(p.stat().st_size for p in files) <= 40e6
+
+
 def test_a_resumed_runs_superseded_events_are_dropped_and_the_last_one_before_the_checkpoint_kept(tmp_path):
     """Two event files as a resume writes them: the second opens with purge step P = 3. The first file's events after
     P are dropped (6: never written again; 4: written again, the new value wins); its event at P is kept, as runs

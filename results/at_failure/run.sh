@@ -9,14 +9,15 @@
 # (a snapshot of the scripts, e.g. `git worktree add --detach /work/snap49 <commit>`, and the workdir).
 set -u
 snapshot=$1 workdir=$2
-# Each team's branch point: its team file beside the eval log (and TensorBoard events) of the run it was cut from
+# Each team's branch point: its team file beside the eval log (and TensorBoard events) of the run it was cut from,
+# unpacked from the light format results/ commits them in (tools/logs.py)
 for seed in 4 5 6 7 8; do
-    source=results/ant_study/history/ant__mqf__$seed
+    source=results/ant_study/team_logs/ant__mqf__$seed
     [ "$seed" -le 5 ] && source=results/ant_protocol/runs/ant__mqf__$seed
-    mkdir -p "$workdir/runs/ant__mqf__$seed"
-    cp -n results/ant_study/teams/ant__mqf__$seed.pt "$workdir/runs/ant__mqf__$seed/team.pt"
-    cp -n "$source"/eval.jsonl "$source"/config.json "$workdir/runs/ant__mqf__$seed/"
-    for events in "$source"/events.out.tfevents.*; do [ -e "$events" ] && cp -n "$events" "$workdir/runs/ant__mqf__$seed/"; done
+    folder=$workdir/runs/ant__mqf__$seed
+    mkdir -p "$folder"
+    cp -n results/ant_study/teams/ant__mqf__$seed.pt "$folder/team.pt"
+    [ -e "$folder/eval.jsonl" ] || python tools/logs.py unpack "$source" --out "$folder"
 done
 python tools/runner.py --protocol gridworld --methods vdn ca-vdn --name-prefix empty-memory --workers 2 \
     --scripts-dir "$snapshot" --workdir "$workdir" -- --at-failure empty-memory
