@@ -75,6 +75,23 @@ def test_unpack_gives_back_eval_jsonl_and_events_with_the_same_scalars(run, tmp_
     assert logs.event_scalars(tb / run.name) == logs.scalars(run) and not (tb / run.name / "eval.jsonl").exists()
 
 
+def test_a_run_committed_without_events_opens_in_tensorboard_with_what_its_eval_log_holds(run, tmp_path):
+    """Table I's runs were committed without their events: `tensorboard` writes the eval-time scalars from the eval
+    rows, the values the script logged at those steps (the grid-world logs its training returns there too)."""
+    bare = tmp_path / "runs" / run.name
+    bare.mkdir(parents=True)
+    shutil.copyfile(run / "eval.jsonl", bare / "eval.jsonl")
+    proc = subprocess.run(
+        [*LOGS, "tensorboard", str(bare), "--out", str(tmp_path / "tb")], capture_output=True, text=True
+    )
+    assert proc.returncode == 0, proc.stderr
+    written, logged = logs.event_scalars(tmp_path / "tb" / run.name), logs.scalars(run)
+    grid = "gridworld" in json.loads((run / "config.json").read_text())["env_id"]
+    compared = {k: v for k, v in written.items() if grid or k[0].startswith("eval/")}
+    assert compared and all(logged[k] == v for k, v in compared.items())
+    assert {"eval/team_return"} <= {tag for tag, _ in compared}
+
+
 def test_a_branch_runs_from_an_unpacked_committed_run(tmp_path):
     """An Ant run with its malfunction.pt, committed light (its malfunction.pt kept beside): unpacked, a CA-MQF
     branch from it writes the eval log it writes from the original folder."""

@@ -16,7 +16,8 @@ The readers here (`eval_path`, `eval_bytes`, `eval_rows`, `scalars`) take either
 read logs through them, so a report, a comparison or a table reads a committed light run as it reads a run that a
 script just wrote. `unpack` writes eval.jsonl back (byte for byte) and TensorBoard events made from the scalars:
 for `tensorboard --logdir`, or for a script's `--branch-from`, which reads its source's eval.jsonl. `tensorboard`
-writes only the events, one sub-folder per run. Bad input: one `error:` line, exit status 2.
+writes only the events, one sub-folder per run (for a run committed without events, Table I's: the scalars a
+script logs at each evaluation, from its eval rows). Bad input: one `error:` line, exit status 2.
 """
 
 from __future__ import annotations
@@ -189,7 +190,28 @@ def unpack(run_dir: Path, out_dir: Path, events_only: bool) -> str:
         for p in run_dir.glob(EVENTS):
             shutil.copyfile(p, out_dir / p.name)
         done.append("TensorBoard events (copied)")
+    elif events_only and eval_path(run_dir):
+        write_events(eval_scalars(eval_rows(run_dir)), out_dir)
+        done.append("TensorBoard events of its eval log (committed without its events)")
     return ", ".join(done) or "nothing to unpack"
+
+
+def eval_scalars(rows: list[str]) -> dict[tuple[str, int], float]:
+    """For TensorBoard, a run committed without its events (Table I's): the scalars a script logs at an eval that
+    the eval rows hold too, at the same steps: eval/team_return, eval/return_<agent>, eval/origin_distance, and
+    the training return since the previous row as charts/episodic_return(_<agent>), charts/epsilon (not the losses,
+    which only the events held)."""
+    values = {}
+    for row in map(json.loads, rows):
+        if row.get("kind") != "eval":
+            continue
+        step = row["global_step"]
+        named = {"eval/team_return": row.get("team_return"), "eval/origin_distance": row.get("origin_distance")}
+        named |= {"charts/episodic_return": row.get("train_team_return"), "charts/epsilon": row.get("epsilon")}
+        named |= {f"eval/return_{a}": r for a, r in row.get("returns", {}).items()}
+        named |= {f"charts/episodic_return_{a}": r for a, r in row.get("train_returns", {}).items()}
+        values |= {(tag, step): float(np.float32(v)) for tag, v in named.items() if isinstance(v, int | float)}
+    return values
 
 
 def run_folders(folders: list[Path]) -> list[Path]:
