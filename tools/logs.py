@@ -81,8 +81,8 @@ def event_scalars(run_dir: Path) -> dict[tuple[str, int], float]:
     A resumed run opens a new file that starts with a SessionLog START at its purge step P (experiment.py sets P to
     the checkpoint's step + 1): the earlier files' events after P were superseded, and are dropped; a (tag, step)
     written again replaces the earlier value. TensorBoard itself also drops the earlier events *at* P; they are
-    kept here, because runs made before experiment.py added the + 1 set P to the checkpoint's own step, where the
-    last episode before the checkpoint is logged (results/ant_protocol_max/runs/ant__mqf__1 would lose one)."""
+    kept here, because the scripts before commit 7bda230 set P to the checkpoint's own step, where the last episode
+    before the checkpoint is logged (23 of results/' 156 folders with events would lose such events)."""
     from tensorboard.backend.event_processing.event_file_loader import LegacyEventFileLoader
     from tensorboard.compat.proto.event_pb2 import SessionLog
 
