@@ -2,6 +2,7 @@
 written again into a temporary file by the command their README gives, equal the committed ones; so do the
 tools/report.py tables of results/table1/ and results/ant_first/."""
 
+import importlib.util
 import subprocess
 import sys
 from pathlib import Path
@@ -31,3 +32,56 @@ def test_a_studys_report_tables_regenerate_from_its_runs(tmp_path, study):
     assert written == sorted(p.name for p in folder.iterdir() if p.suffix in (".md", ".csv") and p.name != "README.md")
     for name in written:
         assert (tmp_path / name).read_text() == (folder / name).read_text(), name
+
+
+def _ant_study_module():
+    spec = importlib.util.spec_from_file_location(
+        "at_failure_ant_study", ROOT / "results" / "at_failure" / "ant_study.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_strict_regain_needs_two_successive_evals_at_the_threshold():
+    regain = _ant_study_module().regain
+    evals = [(200, 5.0), (400, 9.5), (600, 8.0), (800, 9.1), (1000, 9.0), (1200, 2.0)]
+    assert regain(evals, 9.0) == 800  # 400 reaches it alone; 800 and 1000 both do
+    assert regain(evals, 9.2) is None  # never twice in a row
+    assert regain(evals[-1:], 1.0) is None  # one eval is not two
+
+
+def test_the_reference_rule_and_the_aim_count_every_study_run_against_r(monkeypatch):
+    """With made-up runs: R is the mean of the reference seeds' finals; a run regains to 0.9 R by the strict rule; the
+    deliverable-4 rule takes the lower of 0.9 D0 and 0.9 R; the aim counts regains within 2000 episodes."""
+    study = _ant_study_module()
+
+    def run(final: float, reach: int, collapse: bool = False, d0: float = 10.0) -> dict:
+        evals = [(e, final if e >= reach else 0.5) for e in range(200, 4001, 200)]
+        return {"D0": d0, "final": final, "evals": evals, "collapse": collapse, "test": -200.0 if collapse else 10.0}
+
+    references = {("A", 4): 4.0, ("A", 5): 6.0, ("A", 6): 5.0, ("B", 4): 8.0, ("B", 5): 8.0, ("B", 6): 8.0}
+    monkeypatch.setattr(study, "reference_run", lambda f, s: run(references[(f, s)], 1000))
+    runs = {}
+    for proto in study.PROTOCOLS:
+        for f in study.FAILURES:
+            for m in study.METHODS:
+                for s in study.SEEDS:
+                    # empty memory, failure A: reaches 4.6 m (0.92 R, R = 5) at 1800 episodes, or at 2600 for seed 8;
+                    # failure B: reaches 7.0 m (< 0.9 R = 7.2, > 0.9 D0 = 6.3 with D0 = 7), one CA-MQF collapse
+                    if proto == "empty" and f == "A":
+                        runs[(proto, f, m, s)] = run(4.6, 2600 if s == 8 else 1800)
+                    elif proto == "empty":
+                        runs[(proto, f, m, s)] = run(7.0, 600, collapse=(m == "ca-mqf" and s == 4), d0=7.0)
+                    else:
+                        runs[(proto, f, m, s)] = run(2.0, 200)
+    text = "\n".join(study.reference_sections(runs))
+    assert "- R of failure A: 5.00 m" in text and "- R of failure B: 8.00 m" in text
+    assert "| A | 4 | 4.00 | 1000 | 10.0 |" in text  # the reference's own episodes to 90% of its final
+    assert "| A | MQF | 8 | 0.40 / 0.92 | – / 2600 |" in text
+    assert "| B | CA-MQF | 4 | 0.25 / 0.88 | – / – |" in text
+    assert "regain (strict rule, to min(0.9 × D0, 0.9 × R), within 4000 episodes): 20/20" in text
+    assert "- collapses: 1/20" in text and "(≥ 11 regain, ≤ 2 collapse): yes" in text
+    assert "- empty memory, MQF: 4/10" in text and "0 of 10 collapse; the aim is not met" in text
+    assert "- empty memory, CA-MQF: 4/10" in text and "1 of 10 collapse; the aim is not met" in text
+    assert "- kept memory, MQF: 0/10" in text

@@ -5,7 +5,8 @@ paired tests (empty minus kept memory per method; CA-MQF minus MQF under the bet
     python results/at_failure/ant_study.py [OUT]  # writes results/at_failure/ant_study.md (or OUT) from the logs
 
 Kept memory: the Ant study's branches (results/ant_study/runs/study-*); empty memory: results/at_failure/runs/
-empty-*. A pair with a run still missing is listed as pending and left out of the tests.
+empty-*; the crippled-from-scratch reference: results/at_failure/runs/crippled-*. A pair with a run still missing is
+listed as pending and left out of the tests.
 """
 
 import json
@@ -26,7 +27,15 @@ METHODS = {"mqf": "MQF", "ca-mqf": "CA-MQF"}
 SEEDS = (4, 5, 6, 7, 8)
 PROTOCOLS = {"kept": "results/ant_study/runs/study-lock-{f}__iqf_mqf_ca-{m}__{s}"}
 PROTOCOLS["empty"] = "results/at_failure/runs/empty-lock-{f}__iqf_mqf_ca-{m}__{s}"
-COLLAPSE, BUDGET = -100.0, 4000
+REFERENCE, REFERENCE_SEEDS = "results/at_failure/runs/crippled-lock-{f}__iqf_mqf_ca__{s}", (4, 5, 6)
+COLLAPSE, BUDGET, AIM_BUDGET = -100.0, 4000, 2000
+
+
+def regain(evals: list[tuple[int, float]], threshold: float) -> int | None:
+    """Episodes from the failure to the first of two successive evals at or above threshold; None if never.
+
+    evals: (episodes since the failure, mean distance) of every eval after the failure, in order."""
+    return next((evals[i][0] for i in range(len(evals) - 1) if min(evals[i][1], evals[i + 1][1]) >= threshold), None)
 
 
 def measures(run_dir: Path) -> dict | None:
@@ -38,9 +47,7 @@ def measures(run_dir: Path) -> dict | None:
     failure, d0 = before["episode"], before["origin_distance"]
     evals = [r for r in rows if r["kind"] == "eval" and r["episode"] > failure]
     distances = [r["origin_distance"] for r in evals]
-    regain = next(
-        (evals[i]["episode"] - failure for i in range(len(evals) - 1) if min(distances[i : i + 2]) >= 0.9 * d0), None
-    )
+    after = [(r["episode"] - failure, r["origin_distance"]) for r in evals]
     final_test = [r for r in rows if r["kind"] == "test" and r["episode"] == evals[-1]["episode"]][-1]
     q = [
         abs(v)
@@ -50,10 +57,12 @@ def measures(run_dir: Path) -> dict | None:
     return {
         "D0": d0,
         "drop": d0 - float(np.mean(distances[:5])),
-        "regain": regain,
+        "regain": regain(after, 0.9 * d0),
         "final": float(np.mean(distances[-5:])),
         "collapse": final_test["team_return"] < COLLAPSE,
         "peak |Q|": max(q) if q else math.nan,
+        "evals": after,
+        "test": final_test["team_return"],
     }
 
 
@@ -80,6 +89,85 @@ def mcnemar(a: list[bool], b: list[bool]) -> str:
     )
     p = binomtest(min(only_a, only_b), only_a + only_b).pvalue if only_a + only_b else 1.0
     return f"{only_a} pairs only kept, {only_b} only empty: exact McNemar p = {p:.3f}"
+
+
+def reference_run(fail: str, seed: int) -> dict | None:
+    return measures(ROOT / REFERENCE.format(f=FAILURES[fail], s=seed))
+
+
+def reference_sections(runs: dict) -> list[str]:
+    """The crippled-from-scratch reference R of each failure (the mean final distance of its seeds), every study run
+    against it, README's rule for a further remedy and the issue's aim; "pending" until a failure's seeds are done."""
+    lines = ["", "## The crippled-from-scratch reference", ""]
+    lines += ["A fresh MQF team with the failure from its first episodes, 8000 episodes; R = the mean final distance"]
+    lines += ["(last 5 evals) of the failure's seeds; episodes to 90%: to the first of two successive evals at 0.9 ×"]
+    lines += ["that seed's own final distance.", ""]
+    lines += [
+        "| failure | seed | final distance | episodes to 90% of it | final test return |",
+        "|---|---|---|---|---|",
+    ]
+    reference = {}
+    for fail in FAILURES:
+        finished = []
+        for s in REFERENCE_SEEDS:
+            r = reference_run(fail, s)
+            if r is None:
+                lines += [f"| {fail} | {s} | pending | pending | pending |"]
+                continue
+            finished.append(r["final"])
+            took = regain(r["evals"], 0.9 * r["final"])
+            lines += [f"| {fail} | {s} | {r['final']:.2f} | {'–' if took is None else took} | {r['test']:.1f} |"]
+        if len(finished) == len(REFERENCE_SEEDS):
+            reference[fail] = float(np.mean(finished))
+    lines += [""] + [
+        f"- R of failure {f}: " + (f"{reference[f]:.2f} m" if f in reference else "pending") for f in FAILURES
+    ]
+    lines += ["", "## Every study run against the reference", ""]
+    lines += ["regain to 0.9 × R: the strict rule against 0.9 × R instead of 0.9 × D0 (– within 4000 episodes).", ""]
+    lines += [
+        "| failure | method | seed | final / R: kept / empty | regain to 0.9 × R: kept / empty |",
+        "|---|---|---|---|---|",
+    ]
+    for fail in FAILURES:
+        for m, name in METHODS.items():
+            for s in SEEDS:
+                pair = [runs[(p, fail, m, s)] for p in PROTOCOLS]
+                if fail not in reference:
+                    lines += [f"| {fail} | {name} | {s} | pending | pending |"]
+                    continue
+                shares = " / ".join("pending" if r is None else f"{r['final'] / reference[fail]:.2f}" for r in pair)
+                took = [None if r is None else regain(r["evals"], 0.9 * reference[fail]) for r in pair]
+                shown = " / ".join(
+                    "pending" if r is None else ("–" if t is None else str(t)) for r, t in zip(pair, took, strict=True)
+                )
+                lines += [f"| {fail} | {name} | {s} | {shares} | {shown} |"]
+    empty = [(f, runs[("empty", f, m, s)]) for f in FAILURES for m in METHODS for s in SEEDS]
+    lines += ["", "## README's rule for a further remedy (deliverable 4)", ""]
+    if len(reference) < len(FAILURES) or any(r is None for _, r in empty):
+        lines += ["- waits for the 20 empty-memory runs and the reference"]
+    else:
+        regained = sum(regain(r["evals"], min(0.9 * r["D0"], 0.9 * reference[f])) is not None for f, r in empty)
+        collapsed = sum(r["collapse"] for _, r in empty)
+        recovers = regained >= 11 and collapsed <= 2
+        lines += [
+            f"- regain (strict rule, to min(0.9 × D0, 0.9 × R), within {BUDGET} episodes): {wilson(regained, 20)}"
+        ]
+        lines += [f"- collapses: {wilson(collapsed, 20)}"]
+        lines += [
+            f"- the empty memory makes the team recover (≥ 11 regain, ≤ 2 collapse): {'yes' if recovers else 'no'}"
+        ]
+    lines += ["", f"## The aim: 90% of R within {AIM_BUDGET} episodes in ≥ 8 of 10 pairs, 0 collapses", ""]
+    for proto in PROTOCOLS:
+        for m, name in METHODS.items():
+            done = [(f, runs[(proto, f, m, s)]) for f in FAILURES for s in SEEDS]
+            if len(reference) < len(FAILURES) or any(r is None for _, r in done):
+                lines += [f"- {proto} memory, {name}: pending"]
+                continue
+            met = sum((t := regain(r["evals"], 0.9 * reference[f])) is not None and t <= AIM_BUDGET for f, r in done)
+            collapsed = sum(r["collapse"] for _, r in done)
+            lines += [f"- {proto} memory, {name}: {wilson(met, 10)} pairs regain 90% of R within {AIM_BUDGET}; "]
+            lines[-1] += f"{collapsed} of 10 collapse; the aim is {'met' if met >= 8 and collapsed == 0 else 'not met'}"
+    return lines
 
 
 def main() -> None:
@@ -134,7 +222,9 @@ def main() -> None:
     lines += [f"- median final distance over each protocol's finished runs: kept {medians['kept']:.2f} m, "]
     lines[-1] += f"empty {medians['empty']:.2f} m; the better: {better}"
     lines += [f"- CA-MQF − MQF, final distance: {paired(diffs)}"]
+    lines += reference_sections(runs)
     missing = sorted(f"{f} {m} {s}" for (p, f, m, s), r in runs.items() if r is None)
+    missing += [f"reference {f} {s}" for f in FAILURES for s in REFERENCE_SEEDS if not reference_run(f, s)]
     lines += ["", f"Pending runs: {', '.join(missing) if missing else 'none'}.", ""]
     (Path(sys.argv[1]) if len(sys.argv) > 1 else HERE / "ant_study.md").write_text("\n".join(lines))
     print("\n".join(lines))
