@@ -19,6 +19,7 @@ STUDY_PAGES = [
     "detection.md",
     "several_failures.md",
     "ant_study.md",
+    "at_failure.md",
     "reproducibility.md",
     "install.md",
 ]
