@@ -61,6 +61,6 @@ def main(args: Args) -> None:
 
 
 if __name__ == "__main__":
-    import cli  # tools/cli.py, beside this file
+    from tools import cli  # tools/cli.py (the checkout is on sys.path: also when run in-process, as the tests do)
 
     cli.run(main, Args)
