@@ -85,3 +85,36 @@ def test_the_reference_rule_and_the_aim_count_every_study_run_against_r(monkeypa
     assert "- empty memory, MQF: 4/10" in text and "0 of 10 collapse; the aim is not met" in text
     assert "- empty memory, CA-MQF: 4/10" in text and "1 of 10 collapse; the aim is not met" in text
     assert "- kept memory, MQF: 0/10" in text
+
+
+def test_the_held_out_choice_takes_the_higher_mean_final_distance_a_collapse_counting_zero(monkeypatch, tmp_path):
+    """results/at_failure/heldout.py on made-up runs: lower-lr ends farther on 3 of its 4 runs but collapses on the
+    fourth (scored 0), so reset-heads, with the higher mean score, is chosen; the base is reported, never chosen."""
+    monkeypatch.syspath_prepend(str(ROOT / "results" / "at_failure"))  # heldout.py imports ant_study
+    spec = importlib.util.spec_from_file_location("at_failure_heldout", ROOT / "results" / "at_failure" / "heldout.py")
+    heldout = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(heldout)
+    finals = {"base": [9.0] * 4, "lower-lr": [8.0, 8.0, 8.0, 8.5], "reset-heads": [6.5] * 4}
+    order = {}
+
+    def made_up(path):
+        remedy = next(r for r in ("base", "lower-lr", "reset-heads") if f"heldout-{r}-" in str(path))
+        i = order[remedy] = order.get(remedy, -1) + 1
+        collapse = remedy == "lower-lr" and i == 3
+        return {
+            "D0": 10.0,
+            "drop": 5.0,
+            "regain": None,
+            "final": finals[remedy][i],
+            "collapse": collapse,
+            "peak |Q|": 1,
+        }
+
+    monkeypatch.setattr(heldout, "measures", made_up)
+    monkeypatch.setattr(sys, "argv", ["heldout.py", str(tmp_path / "h.md")])
+    heldout.main()
+    text = (tmp_path / "h.md").read_text()
+    assert "- lower learning rate (3e-4): mean score 6.00 m over 4 runs" in text
+    assert "- reset of the output heads: mean score 6.50 m over 4 runs" in text
+    assert "- base (empty memory, new Adam): mean score 9.00 m over 4 runs" in text
+    assert "Chosen: reset of the output heads." in text
