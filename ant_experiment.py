@@ -73,6 +73,9 @@ class Run(experiment.Run):
         fresh = not self.team or self.args.at_failure == needs
         message = f"{args.branch_from} is a team file (no memory or optimizer): it needs --at-failure {needs}"
         experiment.check([(fresh, message)])
+        same_rate = self.team or self.args.learning_rate == self.saved["args"]["learning_rate"]
+        message = "--learning-rate may change on a branch from a team file only (a malfunction.pt's Adam keeps its own)"
+        experiment.check([(same_rate, message)])
         self.eval_rows = self.kept_rows()
 
     def start(self, config: dict) -> None:

@@ -88,9 +88,6 @@ class Args:
     """more failures after the first, AGENT@EPISODE each (e.g. agent_3@12000): that leg fails too, same mode"""
     at_failure: Literal["keep", "empty-memory", "empty-memory-and-optimizer"] = "keep"
     """what the team keeps when a leg fails: everything, an empty memory, or that and a fresh Adam (experiment.py)"""
-    reset_heads: bool = False
-    """if toggled, each agent's output layer is drawn anew when a leg fails, its target's copied from it (a
-    plasticity remedy: Nikishin et al., ICML 2022; results/at_failure/README.md)"""
     detection: Literal["oracle", "behaviour", "return"] = "oracle"
     """who tells the team who failed: oracle (the paper's assumption), or ant_detection.py's behaviour or return"""
     detection_threshold: float = 20.0
@@ -148,8 +145,7 @@ class Args:
 
 
 SCRIPT, CHECKPOINT_FORMAT = os.path.basename(__file__), 4  # a checkpoint of another script or format is refused
-# What a branch may change besides ant_experiment.BRANCHABLE
-BRANCHABLE = {"algo", "relational_graph", "target_value", "top_fraction", "learning_rate", "reset_heads"}
+BRANCHABLE = {"algo", "relational_graph", "target_value", "top_fraction", "learning_rate"}  # + ant_experiment's
 METHODS = {"iqf": "IQF", "mqf": "MQF", "ca-mqf": "CA-MQF"}
 
 
@@ -218,16 +214,6 @@ class StackedQFunctionals(nn.Module):
             if k < len(self.weights) - 1:
                 x = torch.tanh(x)
         return x
-
-
-@torch.no_grad()
-def reset_heads(qf: StackedQFunctionals, target: StackedQFunctionals, optimizer: torch.optim.Optimizer) -> None:
-    """--reset-heads: the output layer (hidden -> basis coefficients) drawn anew as at the start, the target's equal
-    to it, Adam's moments for it forgotten; the hidden layers keep what they learned."""
-    bound = 1 / math.sqrt(qf.weights[-1].shape[1])
-    for online, copy in ((qf.weights[-1], target.weights[-1]), (qf.biases[-1], target.biases[-1])):
-        copy.copy_(online.uniform_(-bound, bound))
-        optimizer.state.pop(online, None)
 
 
 def greedy_actions(coeffs: torch.Tensor, samples: torch.Tensor, basis: Basis) -> torch.Tensor:
@@ -328,14 +314,10 @@ if __name__ == "__main__":
     nets, optimizers = {"qf": qf, "target": target}, {"qf": optimizer}
     state = dict(nets=nets, optimizers=optimizers, memory=memory, monitor=monitor)  # what a checkpoint holds
     loop = run.restore(rng, **state)
-    for group in optimizer.param_groups:  # a branch may lower the learning rate (a kept Adam restores the source's)
-        group["lr"] = args.learning_rate
     if run.branched:  # the branch point's episode end goes on: the team is told (oracle) or refits (detector)
         change = monitor.episode_end(loop.episode, None, loop.global_step, memory)
         loop.named = change[0] if change else loop.named
         experiment.at_failure(args.at_failure, loop, memory, optimizers)  # the leg fails now: what the team keeps
-        if args.reset_heads:
-            reset_heads(qf, target, optimizer)
     if loop.failed:  # the legs fail as they did before the checkpoint (a branch's: now)
         ant_env.fail_legs(loop, args, env, eval_env, loop.lock_angles)
     mixing = mixing_weights(args.algo, graph_now(args.relational_graph, env.agents, loop.named, planned), device)
@@ -401,8 +383,6 @@ if __name__ == "__main__":
                 loop.failed = loop.failed + [agent]
                 ant_env.fail_legs(loop, args, env, eval_env)
                 experiment.at_failure(args.at_failure, loop, memory, optimizers)
-                if args.reset_heads:
-                    reset_heads(qf, target, optimizer)
         change = monitor.episode_end(loop.episode, ep_return, loop.global_step, memory)
         if change:  # the team is told (the oracle), or finds out (a detector's alarm)
             loop.named, alarm = change

@@ -119,19 +119,12 @@ def terminate_after(cmd, cwd, marker: str):
     [
         ("vdn_ca.py", dict(total_episodes=200, malfunction_episode=10, checkpoint_every=100), "episode 20/"),
         ("iqf_mqf_ca.py", dict(total_episodes=14, malfunction_episode=2, checkpoint_every=0), "episode 3/"),
-        (
-            "iqf_mqf_ca.py",
-            dict(total_episodes=14, malfunction_episode=2, checkpoint_every=0, reset_heads=None),
-            "episode 3/",
-        ),
     ],
 )
 def test_a_run_stopped_by_sigterm_after_the_failure_resumes_to_the_uninterrupted_log(tmp_path, script, changes, marker):
     """Cut inside the refill (the Ant) or after it (the grid-world): the resumed run has the emptied memory, the
-    fresh Adam and the step it was emptied at (and the Ant's heads drawn anew, with --reset-heads), and writes the
-    uninterrupted run's eval.jsonl."""
-    changes = {k: None if v is None else str(v) for k, v in changes.items()}
-    argv = options(script, **changes, at_failure="empty-memory-and-optimizer")
+    fresh Adam and the step it was emptied at, and writes the uninterrupted run's eval.jsonl."""
+    argv = options(script, **{k: str(v) for k, v in changes.items()}, at_failure="empty-memory-and-optimizer")
     cmd = [sys.executable, f"{ROOT}/{script}", *argv]
     full = subprocess.run([*cmd, "--run-name", "full"], cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert full.returncode == 0, full.stderr[-2000:]
@@ -199,36 +192,24 @@ def test_a_team_file_branch_that_cannot_be_made_is_a_one_line_error_writing_noth
     assert message in err and not (tmp_path / "runs" / "b").exists()
 
 
-def test_reset_heads_draws_the_output_layer_anew_at_the_failure_and_keeps_the_hidden_layers(tmp_path):
-    """--reset-heads (iqf_mqf_ca.py): between malfunction.pt (just before the leg fails) and the checkpoint at the
-    failure's episode only the last layer changed; the target's equals it and Adam forgot its moments; the default
-    run's hidden and output layers are those of malfunction.pt."""
-    at = FAILURE["iqf_mqf_ca.py"]
-    argv = options("iqf_mqf_ca.py", total_episodes=at + 1, checkpoint_every=at, keep_checkpoint=None)
-    for name, extra in (("reset", ["--reset-heads"]), ("plain", [])):
-        run_ok("iqf_mqf_ca.py", tmp_path, *argv, "--malfunction-checkpoint", *extra, "--run-name", name)
-    for name in ("reset", "plain"):
-        before = load(tmp_path / "runs" / name / "malfunction.pt")
-        after = load(tmp_path / "runs" / name / "checkpoint.pt")
-        qf_before, qf, target = before["nets"]["qf"], after["nets"]["qf"], after["nets"]["target"]
-        last = sorted(k for k in qf if k.startswith("weights."))[-1].split(".")[1]
-        for key in qf:
-            changed = not torch.equal(qf[key], qf_before[key])
-            assert changed == (name == "reset" and key.endswith(f".{last}")), key
-        if name == "reset":
-            assert all(torch.equal(qf[k], target[k]) for k in (f"weights.{last}", f"biases.{last}"))
-            adam = after["optimizers"]["qf"]
-            heads = {int(last), 2 * int(last) + 1}  # qf.parameters(): weights.0..last, then biases.0..last
-            assert adam["state"] and not heads & set(adam["state"]), sorted(adam["state"])
-
-
-@pytest.mark.parametrize("source", ["team.pt", "malfunction.pt"])
-def test_a_branch_may_lower_the_learning_rate_a_kept_adam_included(team_file, tmp_path, source):
+def test_a_branch_from_a_team_file_may_lower_the_learning_rate(team_file, tmp_path):
     shutil.copytree(team_file / "runs", tmp_path / "runs")
-    what = "empty-memory-and-optimizer" if source == "team.pt" else "keep"
     argv = options("iqf_mqf_ca.py", total_episodes=5, checkpoint_every=1, keep_checkpoint=None)
-    branch = ["--branch-from", f"runs/src-iqf_mqf_ca/{source}", "--at-failure", what, "--learning-rate", "3e-4"]
-    run_ok("iqf_mqf_ca.py", tmp_path, *argv, *branch, "--run-name", "b")
+    branch = ["--branch-from", "runs/src-iqf_mqf_ca/team.pt", "--at-failure", "empty-memory-and-optimizer"]
+    run_ok("iqf_mqf_ca.py", tmp_path, *argv, *branch, "--learning-rate", "3e-4", "--run-name", "b")
     ckpt = load(tmp_path / "runs" / "b" / "checkpoint.pt")
     assert [g["lr"] for g in ckpt["optimizers"]["qf"]["param_groups"]] == [3e-4]
     assert json.loads((tmp_path / "runs" / "b" / "config.json").read_text())["learning_rate"] == 3e-4
+
+
+@pytest.mark.parametrize("what", ["keep", "empty-memory-and-optimizer"])
+def test_a_branch_from_a_malfunction_checkpoint_keeps_its_learning_rate(team_file, tmp_path, what):
+    """Its Adam, restored (and, with a new Adam, its param groups too), carries the source's rate: a changed
+    --learning-rate would be silently ignored, so it is a one-line error that writes nothing."""
+    shutil.copytree(team_file / "runs", tmp_path / "runs")
+    branch = ["--branch-from", "runs/src-iqf_mqf_ca/malfunction.pt", "--at-failure", what, "--learning-rate", "3e-4"]
+    code, _, err = run_script("iqf_mqf_ca.py", tmp_path, *branch, "--run-name", "b")
+    assert_one_line_error(code, err)
+    assert (
+        "--learning-rate may change on a branch from a team file only" in err and not (tmp_path / "runs" / "b").exists()
+    )

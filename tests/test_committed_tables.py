@@ -88,19 +88,19 @@ def test_the_reference_rule_and_the_aim_count_every_study_run_against_r(monkeypa
 
 
 def test_the_held_out_choice_takes_the_higher_mean_final_distance_a_collapse_counting_zero(monkeypatch, tmp_path):
-    """results/at_failure/heldout.py on made-up runs: lower-lr ends farther on 3 of its 4 runs but collapses on the
-    fourth (scored 0), so reset-heads, with the higher mean score, is chosen; the base is reported, never chosen."""
+    """results/at_failure/heldout.py on made-up runs: 3e-4 ends farther on 3 of its 4 runs but collapses on the
+    fourth (scored 0), so 1e-4, with the higher mean score, is chosen; the base is reported, never chosen."""
     monkeypatch.syspath_prepend(str(ROOT / "results" / "at_failure"))  # heldout.py imports ant_study
     spec = importlib.util.spec_from_file_location("at_failure_heldout", ROOT / "results" / "at_failure" / "heldout.py")
     heldout = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(heldout)
-    finals = {"base": [9.0] * 4, "lower-lr": [8.0, 8.0, 8.0, 8.5], "reset-heads": [6.5] * 4}
+    finals = {"base": [9.0] * 4, "lr3e-4": [8.0, 8.0, 8.0, 8.5], "lr1e-4": [6.5] * 4}
     order = {}
 
     def made_up(path):
-        remedy = next(r for r in ("base", "lower-lr", "reset-heads") if f"heldout-{r}-" in str(path))
+        remedy = next(r for r in finals if f"heldout-{r}-" in str(path))
         i = order[remedy] = order.get(remedy, -1) + 1
-        collapse = remedy == "lower-lr" and i == 3
+        collapse = remedy == "lr3e-4" and i == 3
         return {
             "D0": 10.0,
             "drop": 5.0,
@@ -114,7 +114,7 @@ def test_the_held_out_choice_takes_the_higher_mean_final_distance_a_collapse_cou
     monkeypatch.setattr(sys, "argv", ["heldout.py", str(tmp_path / "h.md")])
     heldout.main()
     text = (tmp_path / "h.md").read_text()
-    assert "- lower learning rate (3e-4): mean score 6.00 m over 4 runs" in text
-    assert "- reset of the output heads: mean score 6.50 m over 4 runs" in text
-    assert "- base (empty memory, new Adam): mean score 9.00 m over 4 runs" in text
-    assert "Chosen: reset of the output heads." in text
+    assert "- Adam at 3e-4: mean score 6.00 m over 4 runs" in text
+    assert "- Adam at 1e-4: mean score 6.50 m over 4 runs" in text
+    assert "- base (empty memory, new Adam at 1e-3): mean score 9.00 m over 4 runs" in text
+    assert "Chosen: Adam at 1e-4." in text

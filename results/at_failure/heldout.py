@@ -1,6 +1,6 @@
 """Deliverable 4's held-out choice, by the rule results/at_failure/README.md fixed before its runs: per run the drop,
 the strict regain, the final distance (last 5 evals), the collapse and peak |mean Q| after the failure; per remedy
-the mean final distance over its 4 runs (a collapse counting as 0); the chosen candidate (not the base).
+the mean final distance over its 4 runs (a collapse counting as 0); the chosen learning rate (not the base's).
 
     python results/at_failure/heldout.py [OUT]  # writes results/at_failure/heldout.md (or OUT) from the logs
 """
@@ -15,9 +15,8 @@ sys.path.insert(0, str(HERE))
 from ant_study import ROOT, measures  # noqa: E402  (the same measures as the study's)
 
 RUN = "results/at_failure/runs/heldout-{r}-lock-agent_1+agent_2__iqf_mqf_ca-{m}__{s}"
-REMEDIES = {"base": "base (empty memory, new Adam)", "lower-lr": "lower learning rate (3e-4)"}
-REMEDIES["reset-heads"] = "reset of the output heads"
-CANDIDATES, METHODS, SEEDS = ("lower-lr", "reset-heads"), {"mqf": "MQF", "ca-mqf": "CA-MQF"}, (4, 5)
+REMEDIES = {"base": "base (empty memory, new Adam at 1e-3)", "lr3e-4": "Adam at 3e-4", "lr1e-4": "Adam at 1e-4"}
+CANDIDATES, METHODS, SEEDS = ("lr3e-4", "lr1e-4"), {"mqf": "MQF", "ca-mqf": "CA-MQF"}, (4, 5)
 
 
 def main() -> None:
