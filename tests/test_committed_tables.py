@@ -61,7 +61,6 @@ def test_the_reference_rule_and_the_aim_count_every_study_run_against_r(monkeypa
         return {"D0": d0, "final": final, "evals": evals, "collapse": collapse, "test": -200.0 if collapse else 10.0}
 
     references = {("A", 4): 4.0, ("A", 5): 6.0, ("A", 6): 5.0, ("B", 4): 8.0, ("B", 5): 8.0, ("B", 6): 8.0}
-    monkeypatch.setattr(study, "reference_run", lambda f, s: run(references[(f, s)], 1000))
     runs = {}
     for proto in study.PROTOCOLS:
         for f in study.FAILURES:
@@ -75,7 +74,7 @@ def test_the_reference_rule_and_the_aim_count_every_study_run_against_r(monkeypa
                         runs[(proto, f, m, s)] = run(7.0, 600, collapse=(m == "ca-mqf" and s == 4), d0=7.0)
                     else:
                         runs[(proto, f, m, s)] = run(2.0, 200)
-    text = "\n".join(study.reference_sections(runs))
+    text = "\n".join(study.reference_sections(runs, {key: run(final, 1000) for key, final in references.items()}))
     assert "- R of failure A: 5.00 m" in text and "- R of failure B: 8.00 m" in text
     assert "| A | 4 | 4.00 | 1000 | 10.0 |" in text  # the reference's own episodes to 90% of its final
     assert "| A | MQF | 8 | 0.40 / 0.92 | – / 2600 |" in text

@@ -95,9 +95,10 @@ def reference_run(fail: str, seed: int) -> dict | None:
     return measures(ROOT / REFERENCE.format(f=FAILURES[fail], s=seed))
 
 
-def reference_sections(runs: dict) -> list[str]:
-    """The crippled-from-scratch reference R of each failure (the mean final distance of its seeds), every study run
-    against it, README's rule for a further remedy and the issue's aim; "pending" until a failure's seeds are done."""
+def reference_sections(runs: dict, references: dict) -> list[str]:
+    """The crippled-from-scratch reference R of each failure (the mean final distance of its seeds; references: the
+    measures of each (failure, seed)'s run, None while pending), every study run against it, README's rule for a
+    further remedy and the issue's aim; "pending" until a failure's seeds are done."""
     lines = ["", "## The crippled-from-scratch reference", ""]
     lines += ["A fresh MQF team with the failure from its first episodes, 8000 episodes; R = the mean final distance"]
     lines += ["(last 5 evals) of the failure's seeds; episodes to 90%: to the first of two successive evals at 0.9 ×"]
@@ -110,7 +111,7 @@ def reference_sections(runs: dict) -> list[str]:
     for fail in FAILURES:
         finished = []
         for s in REFERENCE_SEEDS:
-            r = reference_run(fail, s)
+            r = references[(fail, s)]
             if r is None:
                 lines += [f"| {fail} | {s} | pending | pending | pending |"]
                 continue
@@ -222,9 +223,10 @@ def main() -> None:
     lines += [f"- median final distance over each protocol's finished runs: kept {medians['kept']:.2f} m, "]
     lines[-1] += f"empty {medians['empty']:.2f} m; the better: {better}"
     lines += [f"- CA-MQF − MQF, final distance: {paired(diffs)}"]
-    lines += reference_sections(runs)
+    references = {(f, s): reference_run(f, s) for f in FAILURES for s in REFERENCE_SEEDS}
+    lines += reference_sections(runs, references)
     missing = sorted(f"{f} {m} {s}" for (p, f, m, s), r in runs.items() if r is None)
-    missing += [f"reference {f} {s}" for f in FAILURES for s in REFERENCE_SEEDS if not reference_run(f, s)]
+    missing += [f"reference {f} {s}" for (f, s), r in references.items() if r is None]
     lines += ["", f"Pending runs: {', '.join(missing) if missing else 'none'}.", ""]
     (Path(sys.argv[1]) if len(sys.argv) > 1 else HERE / "ant_study.md").write_text("\n".join(lines))
     print("\n".join(lines))

@@ -13,12 +13,12 @@ budget=(--total-episodes 8002 --eval-every 200 --eval-episodes 20 --test-episode
 crippled=(--algo mqf --malfunction-mode lock --malfunction-agent agent_0 --malfunction-episode 1 --at-failure empty-memory)
 runner=(python tools/runner.py --script iqf_mqf_ca.py --scripts-dir "$snapshot" --workdir "$workdir" --workers 1)
 pids=()
+trap 'kill -TERM "${pids[@]}" 2>/dev/null' INT TERM  # set before the runners start: a stop never misses them
 for failure in agent_3 agent_1; do
     "${runner[@]}" --seeds 4 5 6 --name-prefix "crippled-lock-agent_0+$failure" -- \
         "${crippled[@]}" --later-malfunctions "$failure@2" "${budget[@]}" &
     pids+=($!)
 done
-trap 'kill -TERM "${pids[@]}" 2>/dev/null' INT TERM
 status=0
 for pid in "${pids[@]}"; do
     while true; do  # a trapped signal ends `wait` early: wait again until the runner has stopped
