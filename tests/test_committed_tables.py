@@ -86,6 +86,29 @@ def test_the_reference_rule_and_the_aim_count_every_study_run_against_r(monkeypa
     assert "- kept memory, MQF: 0/10" in text
 
 
+def test_the_pooled_section_gives_each_protocol_and_methods_median_range_and_counts():
+    """Made-up runs: the pooled row of a protocol and method takes only its finished runs; median [min–max] of the
+    drop, the final distance and the peak |mean Q|; regains and collapses as k/n with Wilson intervals."""
+    study = _ant_study_module()
+    runs = {
+        (p, f, m, s): None for p in study.PROTOCOLS for f in study.FAILURES for m in study.METHODS for s in study.SEEDS
+    }
+    finals = [3.0, 5.0, 9.0]
+    for s, final in zip(study.SEEDS, finals, strict=False):
+        run = {
+            "drop": final / 2,
+            "final": final,
+            "peak |Q|": 100.0 * final,
+            "collapse": s == 4,
+            "regain": 1000 if s == 6 else None,
+        }
+        runs[("empty", "A", "mqf", s)] = run
+    text = "\n".join(study.pooled_section(runs))
+    assert "| empty | MQF | 3 | 2.50 [1.50–4.50] | 1/3 [0.06, 0.79] | 5.00 [3.00–9.00] | 1/3 [0.06, 0.79] |" in text
+    assert "| 500 [300–900] |" in text
+    assert "| kept | CA-MQF | 0 | pending |" in text
+
+
 def test_the_held_out_choice_takes_the_higher_mean_final_distance_a_collapse_counting_zero(monkeypatch, tmp_path):
     """results/at_failure/heldout.py on made-up runs: 3e-4 ends farther on 3 of its 4 runs but collapses on the
     fourth (scored 0), so 1e-4, with the higher mean score, is chosen; the base is reported, never chosen."""

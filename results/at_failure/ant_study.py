@@ -91,6 +91,30 @@ def mcnemar(a: list[bool], b: list[bool]) -> str:
     return f"{only_a} pairs only kept, {only_b} only empty: exact McNemar p = {p:.3f}"
 
 
+def spread(values: list[float], fmt: str = ".2f") -> str:
+    return f"{np.median(values):{fmt}} [{min(values):{fmt}}–{max(values):{fmt}}]"
+
+
+def pooled_section(runs: dict) -> list[str]:
+    """Each protocol and method pooled over its finished (failure, seed) pairs: the median [min–max] of the drop,
+    the final distance and the peak |mean Q|; regains and collapses as counts with Wilson intervals."""
+    lines = ["", "## Pooled over the (failure, seed) pairs", ""]
+    lines += ["median [min–max] over the finished runs; counts with 95% Wilson intervals.", ""]
+    lines += ["| memory | method | runs | drop (m) | regains (strict rule) | final (m) | collapses | peak \\|Q\\| |"]
+    lines += ["|---|---|---|---|---|---|---|---|"]
+    for proto in PROTOCOLS:
+        for m, name in METHODS.items():
+            done = [r for (p, _, q, _), r in runs.items() if p == proto and q == m and r]
+            if not done:
+                lines += [f"| {proto} | {name} | 0 | pending | pending | pending | pending | pending |"]
+                continue
+            n, regained = len(done), sum(r["regain"] is not None for r in done)
+            cells = [spread([r["drop"] for r in done]), wilson(regained, n), spread([r["final"] for r in done])]
+            cells += [wilson(sum(r["collapse"] for r in done), n), spread([r["peak |Q|"] for r in done], ".0f")]
+            lines += [f"| {proto} | {name} | {n} | " + " | ".join(cells) + " |"]
+    return lines
+
+
 def reference_run(fail: str, seed: int) -> dict | None:
     return measures(ROOT / REFERENCE.format(f=FAILURES[fail], s=seed))
 
@@ -187,7 +211,8 @@ def main() -> None:
         f"the first of two successive evals at 0.9 × D0 (– within {BUDGET}); collapse: final test return < −100.",
         "",
     ]
-    lines += ["| failure | method | seed | " + " | ".join(f"{k}: kept / empty" for k in keys) + " |"]
+    header = [k.replace("|", "\\|") + ": kept / empty" for k in keys]  # a bare | would split the markdown cell
+    lines += ["| failure | method | seed | " + " | ".join(header) + " |"]
     lines += ["|---" * (3 + len(keys)) + "|"]
     fmt = {"regain": lambda v: "–" if v is None else str(v), "collapse": lambda v: "yes" if v else "no"}
     fmt["peak |Q|"] = lambda v: f"{v:.0f}"
@@ -200,6 +225,7 @@ def main() -> None:
                     show = fmt.get(k, lambda v: f"{v:.2f}")
                     cells.append(" / ".join("pending" if r is None else show(r[k]) for r in pair))
                 lines += [f"| {fail} | {name} | {s} | " + " | ".join(cells) + " |"]
+    lines += pooled_section(runs)
     lines += ["", "## Test 1: empty minus kept memory (pairs by failure and seed)", ""]
     for m, name in METHODS.items():
         pairs = [(runs[("kept", f, m, s)], runs[("empty", f, m, s)]) for f in FAILURES for s in SEEDS]
