@@ -140,3 +140,17 @@ def test_the_held_out_choice_takes_the_higher_mean_final_distance_a_collapse_cou
     assert "- Adam at 1e-4: mean score 6.50 m over 4 runs" in text
     assert "- base (empty memory, new Adam at 1e-3): mean score 9.00 m over 4 runs" in text
     assert "Chosen: Adam at 1e-4." in text
+
+
+def test_the_ant_study_figure_draws_from_the_committed_logs(tmp_path):
+    """results/at_failure/figure.py, the command docs/at_failure.md gives, writes a PNG of its 2 × 2 panels."""
+    out = tmp_path / "fig.png"
+    script = ROOT / "results" / "at_failure" / "figure.py"
+    proc = subprocess.run([sys.executable, str(script), str(out)], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    head = out.read_bytes()[:24]
+    assert head[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")) == (
+        1100,
+        715,
+    )  # 10 × 6.5 in, 110 dpi
