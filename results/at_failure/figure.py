@@ -47,7 +47,8 @@ def main() -> None:
             if col == 0:
                 ax.set_ylabel("eval distance / D0")
     axes[0, 0].legend(loc="lower right", fontsize=8)
-    fig.suptitle("Teams 4–8 after two legs lock at episodes 8000, 8001 (thin: each seed; dashed: 0.9 × D0)", fontsize=11)
+    title = "Teams 4–8 after two legs lock at episodes 8000, 8001 (thin: each seed; dashed: 0.9 × D0)"
+    fig.suptitle(title, fontsize=11)
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     print(f"wrote {out}")
